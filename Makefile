@@ -1,0 +1,49 @@
+# irhs-station: the two commands a fresh machine needs are `make demo` and `make test`.
+# Both bootstrap .venv and build the firmware first.
+PY        ?= python3
+VENV      := .venv
+VPY       := $(VENV)/bin/python
+STAMP     := $(VENV)/.installed
+FW_BUILD  := firmware/build
+FW_LIB    := firmware/build-lib
+JOBS      ?= 2
+
+.PHONY: all venv firmware test test-py test-fw demo bench clean
+
+all: test
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(VPY) -m pip install -q --upgrade pip
+	$(VPY) -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+# The firmware: a sanitizer build (ASan+UBSan) for ctest, and a plain release build of the shared
+# library that the sensor simulator loads with ctypes (an ASan library cannot be dlopen'ed by python).
+firmware:
+	@if [ -f firmware/CMakeLists.txt ]; then \
+	  cmake -S firmware -B $(FW_BUILD) -DCMAKE_BUILD_TYPE=Debug -DIRHS_SANITIZE=ON >/dev/null && \
+	  cmake --build $(FW_BUILD) -j $(JOBS) && \
+	  cmake -S firmware -B $(FW_LIB) -DCMAKE_BUILD_TYPE=Release -DIRHS_SANITIZE=OFF >/dev/null && \
+	  cmake --build $(FW_LIB) -j $(JOBS) ; \
+	else echo "firmware: no CMakeLists.txt yet"; fi
+
+test-fw: firmware
+	@if [ -f firmware/CMakeLists.txt ]; then \
+	  cd $(FW_BUILD) && ctest --output-on-failure -j $(JOBS) ; fi
+
+test-py: venv firmware
+	$(VPY) -m pytest -q
+
+test: test-fw test-py
+
+demo: venv firmware
+	$(VPY) -m host.cli demo
+
+bench: venv firmware
+	@for b in bench/bench_*.py; do echo "== $$b"; $(VPY) $$b || exit 1; done
+
+clean:
+	rm -rf $(FW_BUILD) .pytest_cache

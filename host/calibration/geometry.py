@@ -1,0 +1,74 @@
+"""Frames and rotations exactly as the paper's Eqs. 3-5 (Deng et al. 2023).
+
+Naming: ``R_C_P`` maps vectors expressed in frame P into frame C (the paper's R_C^P), ``R_P_B`` maps
+B into the table frame P at a pose (the paper's R_{P_i}^B). The elementary rotations are the
+paper's (passive) matrices, printed in Eqs. 4-5. All angles in degrees at the API, radians inside.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+OFFSET_FORMS = ("printed", "correct")
+
+
+def rot_x(w_rad):
+    """R(X, w) of Eq. 4; ``w_rad`` scalar or array (...,) -> (..., 3, 3)."""
+    w = np.asarray(w_rad, dtype=float)
+    c, s = np.cos(w), np.sin(w)
+    o, z = np.ones_like(w), np.zeros_like(w)
+    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, s], -1), np.stack([z, -s, c], -1)], -2)
+
+
+def rot_y(w_rad):
+    """R(Y, w) of Eq. 5."""
+    w = np.asarray(w_rad, dtype=float)
+    c, s = np.cos(w), np.sin(w)
+    o, z = np.ones_like(w), np.zeros_like(w)
+    return np.stack([np.stack([c, z, -s], -1), np.stack([z, o, z], -1), np.stack([s, z, c], -1)], -2)
+
+
+def rot_z(w_rad):
+    """R(Z, w) of Eqs. 4-5."""
+    w = np.asarray(w_rad, dtype=float)
+    c, s = np.cos(w), np.sin(w)
+    o, z = np.ones_like(w), np.zeros_like(w)
+    return np.stack([np.stack([c, s, z], -1), np.stack([-s, c, z], -1), np.stack([z, z, o], -1)], -2)
+
+
+def R_P_B(omega_x_deg, omega_z_deg):
+    """Eq. 4: R_{P_i}^B = R(X, omega_x) R(Z, omega_z). Arrays broadcast -> (..., 3, 3)."""
+    return rot_x(np.radians(omega_x_deg)) @ rot_z(np.radians(omega_z_deg))
+
+
+def R_C_P(alpha_deg, beta_deg, phi_deg):
+    """Eq. 5: R_C^P = R(Y, beta) R(X, alpha) R(Z, phi)."""
+    return rot_y(np.radians(beta_deg)) @ rot_x(np.radians(alpha_deg)) @ rot_z(np.radians(phi_deg))
+
+
+def targets_in_camera(targets_B, camera_xyz, alpha_deg, beta_deg, phi_deg,
+                      omega_x_deg, omega_z_deg, offset_form: str = "correct"):
+    """Target positions in the camera frame for each pose (Eq. 3).
+
+    targets_B: (K, 3) target positions in B; camera_xyz: (3,) camera optical centre;
+    omega_*_deg: (L,) pose angles. Returns (L, K, 3).
+
+    offset_form ``"printed"``: X_C = R_C^P R_P^B X_D - t, as Eq. 3 is printed (t is then the camera
+    position expressed in frame C). ``"correct"``: X_C = R_C^P (R_P^B X_D - P_X_C), with P_X_C the
+    optical centre in the table frame P. The two are reparametrisations (t = R_C^P P_X_C).
+    """
+    if offset_form not in OFFSET_FORMS:
+        raise ValueError(f"offset_form must be one of {OFFSET_FORMS}, not {offset_form!r}")
+    targets_B = np.asarray(targets_B, float)
+    cam = np.asarray(camera_xyz, float)
+    Rpb = R_P_B(np.atleast_1d(omega_x_deg), np.atleast_1d(omega_z_deg))      # (L,3,3)
+    Rcp = R_C_P(alpha_deg, beta_deg, phi_deg)                                # (3,3)
+    X_P = np.einsum("lij,kj->lki", Rpb, targets_B)                           # (L,K,3)
+    if offset_form == "correct":
+        return np.einsum("ij,lkj->lki", Rcp, X_P - cam)
+    return np.einsum("ij,lkj->lki", Rcp, X_P) - cam
+
+
+def field_angle_deg(X_cam):
+    """Angle between the ray and the camera's +Z (optical) axis, degrees; (..., 3) -> (...)."""
+    X = np.asarray(X_cam, float)
+    return np.degrees(np.arctan2(np.hypot(X[..., 0], X[..., 1]), X[..., 2]))

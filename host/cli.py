@@ -1,0 +1,84 @@
+"""The `irhs` console script.
+
+Subcommands are modules in :mod:`host.commands`, discovered at start-up, so each capability adds its
+own module without touching this file. A command module defines::
+
+    NAME = "fig8"                      # the subcommand
+    HELP = "one line for `irhs --help`"
+    def add_arguments(parser): ...     # argparse arguments (import nothing heavy at module level)
+    def run(args) -> int: ...          # the exit code
+
+Errors: :class:`host.errors.InputError` (and ConfigError) -> one line on stderr, exit 2;
+other :class:`host.errors.StationError` -> one line, their ``exit_code`` (1); Ctrl-C -> 130.
+Anything else is a bug: one line naming it, exit 70, and the traceback only with IRHS_DEBUG=1.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import pkgutil
+import sys
+import traceback
+
+from host import __version__
+from host.errors import StationError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse's default exits 2 too; keep it one line plus usage
+        self.print_usage(sys.stderr)
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _command_modules():
+    import host.commands as pkg
+
+    mods = []
+    for info in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda i: i.name):
+        if info.name.startswith("_"):
+            continue
+        mod = importlib.import_module(f"host.commands.{info.name}")
+        if hasattr(mod, "NAME") and hasattr(mod, "run"):
+            mods.append(mod)
+    return mods
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="irhs", description="Infrared horizon sensor calibration station.")
+    parser.add_argument("--version", action="version", version=f"irhs {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for mod in _command_modules():
+        p = sub.add_parser(mod.NAME, help=mod.HELP, description=getattr(mod, "DESCRIPTION", mod.HELP))
+        if hasattr(mod, "add_arguments"):
+            mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except StationError as exc:
+        print(f"irhs {args.command}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"irhs {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+    except Exception as exc:  # a bug: say so in one line; the traceback on request
+        if os.environ.get("IRHS_DEBUG"):
+            traceback.print_exc()
+        print(f"irhs {args.command}: internal error: {type(exc).__name__}: {exc} "
+              f"(set IRHS_DEBUG=1 for the traceback)", file=sys.stderr)
+        return 70
+
+
+if __name__ == "__main__":
+    sys.exit(main())

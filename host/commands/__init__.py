@@ -1,0 +1,1 @@
+"""`irhs` subcommands, one module each (see host.cli for the contract)."""

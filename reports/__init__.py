@@ -1,0 +1,1 @@
+"""Reports rendered from stored run records only."""

@@ -1,0 +1,1 @@
+"""Station sequences: calibrate, eol, upload. Talk to hardware only through drivers.interfaces."""
