@@ -1,5 +1,6 @@
-"""Camera models: the paper's ideal equidistant model (Eqs. 7-10) and Scaramuzza's polynomial model
-(Eq. 11) with the paper's affine (Eq. 12).
+"""Camera models: the paper's ideal equidistant model (Eqs. 7-10), Scaramuzza's polynomial model
+(Eq. 11) with the paper's affine (Eq. 12), and OCamCalib's model (general affine c, d, e, its own
+frame) for interoperability with ``calib_results.txt`` files.
 
 Pixel convention: u = column, v = row, (0, 0) is the centre of the top-left pixel; camera frame
 X along +u, Y along +v, Z the optical axis (looking along +Z, field angle measured from +Z).
@@ -7,8 +8,15 @@ X along +u, Y along +v, Z the optical axis (looking along +Z, field angle measur
 Contract of every model (kalibr/GIANT style, one shared test harness checks them all):
     param_names: tuple[str, ...]  and  params: np.ndarray (same order)
     project(X_cam (N,3)) -> (uv (N,2), valid (N,) bool)       # invalid rows are NaN
+    project_jac(X_cam (N,3)) -> (uv, valid, J_X (N,2,3), J_p (N,2,P))   # analytic Jacobians
     unproject(uv (N,2)) -> unit vectors (N,3)
     with_params(vector) -> a new model of the same kind
+
+Projection through a polynomial model picks, for each ray, the smallest positive root rho of
+G(rho) = rho z - P(rho) r = 0 (r = |(x, y)|): a monotone table of theta(rho) = atan2(rho, P(rho))
+on the first increasing branch gives the start, Newton polishes it. This works over the whole
+field, including field angles at and past 90 deg. d rho / d(params, X) follow from the implicit
+function theorem: d rho = -(dG/d.) / (dG/d rho).
 """
 from __future__ import annotations
 
@@ -21,7 +29,100 @@ SENSOR_HEIGHT = 288
 PITCH_UM = 17.0
 FOCAL_MM = 2.3
 
+_LUT_SIZE = 8193
+_NEWTON_MAX = 8
 
+
+# --------------------------------------------------------------------------- shared polynomial core
+def _polyval(rho, c):
+    """Horner evaluation of ascending coefficients ``c`` (faster than numpy's polyval for short c)."""
+    out = np.full_like(rho, c[-1], dtype=float)
+    for ci in c[-2::-1]:
+        out = out * rho + ci
+    return out
+
+
+def _theta_lut(poly_full, rho_max):
+    """(rho, theta) samples of theta(rho) = atan2(rho, P(rho)) on its first increasing branch."""
+    rho = np.linspace(0.0, rho_max, _LUT_SIZE)
+    th = np.arctan2(rho, _polyval(rho, poly_full))
+    inc = np.diff(th) > 0
+    stop = int(np.argmin(inc)) if not inc.all() else len(inc)
+    return rho[: stop + 1], th[: stop + 1]
+
+
+def _solve_rho(poly_full, lut, theta, clamp=False):
+    """Smallest positive rho with field angle ``theta`` (rad); NaN where none (unless ``clamp``:
+    then the branch end, used by the estimator to keep residuals finite)."""
+    rho_t, th_t = lut
+    theta = np.asarray(theta, float)
+    ok = (theta >= 0) & (theta <= th_t[-1])
+    rho = np.interp(theta, th_t, rho_t)
+    if clamp and not ok.all():
+        rho_fixed = rho.copy()
+    c, s = np.cos(theta), np.sin(theta)
+    dpoly = np.arange(1, len(poly_full)) * poly_full[1:]
+    for _ in range(_NEWTON_MAX):  # Newton on F(rho) = rho cos(theta) - P(rho) sin(theta)
+        F = rho * c - _polyval(rho, poly_full) * s
+        dF = c - _polyval(rho, dpoly) * s
+        with np.errstate(invalid="ignore", divide="ignore"):
+            step = np.where(np.abs(dF) > 1e-300, F / dF, 0.0)
+        rho = rho - step
+        if not np.any(np.abs(step[ok]) > 1e-13 * (1.0 + np.abs(rho[ok]))):
+            break
+    if clamp:
+        return np.where(ok, rho, rho_fixed), ok
+    return np.where(ok, rho, np.nan), ok
+
+
+def _radial_jac(X, r, rho, drho_dr, drho_dz):
+    """d(u', v')/dX (N,2,3) of u' = rho x / r, v' = rho y / r, given rho(r, z)'s partials."""
+    x, y = X[:, 0], X[:, 1]
+    cx, sy = x / r, y / r
+    r3 = r ** 3
+    J = np.empty((len(x), 2, 3))
+    J[:, 0, 0] = drho_dr * cx * cx + rho * y * y / r3
+    J[:, 0, 1] = drho_dr * sy * cx - rho * x * y / r3
+    J[:, 0, 2] = drho_dz * cx
+    J[:, 1, 0] = drho_dr * cx * sy - rho * x * y / r3
+    J[:, 1, 1] = drho_dr * sy * sy + rho * x * x / r3
+    J[:, 1, 2] = drho_dz * sy
+    return J
+
+
+def _poly_image_plane(X, poly_full, lut, jac=False, clamp=False):
+    """Image-plane point (u', v') of rays X (looking along +Z) for ray ~ [u', v', P(rho)].
+
+    Returns (up, vp, ok[, J_X (N,2,3), J_c (N,2,len(poly_full))])."""
+    r = np.hypot(X[:, 0], X[:, 1])
+    theta = np.arctan2(r, X[:, 2])
+    rho, ok = _solve_rho(poly_full, lut, theta, clamp=clamp)
+    ok = ok & (r > 0)
+    rs = np.where(r > 0, r, 1.0)
+    up, vp = rho * X[:, 0] / rs, rho * X[:, 1] / rs
+    if not jac:
+        return up, vp, ok
+    # implicit function theorem on G(rho; r, z, c) = rho z - P(rho) r
+    dpoly = np.arange(1, len(poly_full)) * poly_full[1:]
+    D = X[:, 2] - _polyval(rho, dpoly) * rs
+    with np.errstate(invalid="ignore", divide="ignore"):
+        drho_dz = -rho / D
+        drho_dr = _polyval(rho, poly_full) / D
+        powers = rho[:, None] ** np.arange(len(poly_full))[None, :]
+        drho_dc = rs[:, None] * powers / D[:, None]
+    J_X = _radial_jac(X, rs, rho, drho_dr, drho_dz)
+    J_c = np.stack([drho_dc * (X[:, 0] / rs)[:, None], drho_dc * (X[:, 1] / rs)[:, None]], 1)
+    return up, vp, ok, J_X, J_c
+
+
+def _finish(uv, valid, *jacs):
+    uv[~valid] = np.nan
+    for J in jacs:
+        J[~valid] = np.nan
+    return (uv, valid, *jacs) if jacs else (uv, valid)
+
+
+# --------------------------------------------------------------------------- ideal equidistant model
 @dataclass(frozen=True)
 class EquidistantModel:
     """Ideal model: rho = f * theta, u = u0 + rho cos(phi), v = v0 + rho sin(phi) (Eqs. 7-10).
@@ -47,16 +148,30 @@ class EquidistantModel:
         return replace(self, u0=float(p[0]), v0=float(p[1]), f_px=float(p[2]))
 
     def project(self, X_cam):
+        return self.project_jac(X_cam, jac=False)
+
+    def project_jac(self, X_cam, jac=True):
+        """Pixels of camera-frame vectors and, with ``jac``, d uv/dX (N,2,3) and d uv/dparams (N,2,3)."""
         X = np.atleast_2d(np.asarray(X_cam, float))
         r = np.hypot(X[:, 0], X[:, 1])
+        n2 = r * r + X[:, 2] ** 2
         theta = np.arctan2(r, X[:, 2])
         rho = self.f_px * theta
+        rs = np.where(r > 0, r, 1.0)
+        cphi = np.where(r > 0, X[:, 0] / rs, 1.0)
+        sphi = np.where(r > 0, X[:, 1] / rs, 0.0)
+        uv = np.stack([self.u0 + rho * cphi, self.v0 + rho * sphi], -1)
+        valid = np.isfinite(uv).all(-1) & (n2 > 0)
+        if not jac:
+            return _finish(uv, valid)
         with np.errstate(invalid="ignore", divide="ignore"):
-            scale = np.where(r > 0, rho / np.where(r > 0, r, 1.0), 0.0)
-        uv = np.stack([self.u0 + scale * X[:, 0], self.v0 + scale * X[:, 1]], -1)
-        valid = np.isfinite(uv).all(-1) & (np.linalg.norm(X, axis=-1) > 0)
-        uv[~valid] = np.nan
-        return uv, valid
+            J_X = _radial_jac(X, rs, rho, self.f_px * X[:, 2] / n2, -self.f_px * r / n2)
+        J_p = np.zeros((len(X), 2, 3))
+        J_p[:, 0, 0] = 1.0
+        J_p[:, 1, 1] = 1.0
+        J_p[:, 0, 2] = theta * cphi
+        J_p[:, 1, 2] = theta * sphi
+        return _finish(uv, valid & (r > 0), J_X, J_p)
 
     def unproject(self, uv):
         uv = np.atleast_2d(np.asarray(uv, float))
@@ -69,6 +184,7 @@ class EquidistantModel:
         return np.stack([c * np.sin(theta), s * np.sin(theta), np.cos(theta)], -1)
 
 
+# --------------------------------------------------------------------------- Scaramuzza + Eq. 12
 @dataclass(frozen=True)
 class ScaramuzzaModel:
     """Polynomial model of Eq. 11 with the affine of Eq. 12.
@@ -132,44 +248,188 @@ class ScaramuzzaModel:
         that picks the smallest positive root of rho cos(theta) - P(rho) sin(theta) = 0."""
         lut = object.__getattribute__(self, "_lut")
         if lut is None:
-            rho_max = 4.0 * float(np.hypot(self.width, self.height))
-            rho = np.linspace(0.0, rho_max, 8193)
-            th = np.arctan2(rho, self.P(rho))
-            inc = np.diff(th) > 0
-            stop = int(np.argmin(inc)) if not inc.all() else len(inc)
-            lut = (rho[: stop + 1], th[: stop + 1])
+            lut = _theta_lut(self.poly_full(), 4.0 * float(np.hypot(self.width, self.height)))
             object.__setattr__(self, "_lut", lut)
         return lut
 
     def rho_of_theta(self, theta):
         """Smallest positive rho whose ray has field angle ``theta`` (radians); NaN where none."""
-        theta = np.asarray(theta, float)
-        rho_t, th_t = self._theta_lut()
-        ok = (theta >= 0) & (theta <= th_t[-1])
-        rho = np.interp(theta, th_t, rho_t)
-        c, s = np.cos(theta), np.sin(theta)
-        for _ in range(4):  # Newton on F(rho) = rho cos(theta) - P(rho) sin(theta)
-            F = rho * c - self.P(rho) * s
-            dF = c - self.dP(rho) * s
-            with np.errstate(invalid="ignore", divide="ignore"):
-                step = np.where(np.abs(dF) > 1e-300, F / dF, 0.0)
-            rho = rho - step
-        rho = np.where(ok, rho, np.nan)
-        return rho
+        return _solve_rho(self.poly_full(), self._theta_lut(), theta)[0]
 
     def project(self, X_cam):
+        return self.project_jac(X_cam, jac=False)
+
+    def project_jac(self, X_cam, jac=True, clamp=False):
+        """Pixels and, with ``jac``, d uv/dX (N,2,3) and d uv/dparams (N,2,len(params)).
+        ``clamp`` (for solvers) keeps rays past the model's field finite instead of NaN."""
         X = np.atleast_2d(np.asarray(X_cam, float))
-        r = np.hypot(X[:, 0], X[:, 1])
-        theta = np.arctan2(r, X[:, 2])
-        rho = self.rho_of_theta(theta)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            cphi = np.where(r > 0, X[:, 0] / np.where(r > 0, r, 1.0), 1.0)
-            sphi = np.where(r > 0, X[:, 1] / np.where(r > 0, r, 1.0), 0.0)
-        u, v = self.to_pixels(rho * cphi, rho * sphi)
-        uv = np.stack([u, v], -1)
-        valid = np.isfinite(uv).all(-1) & (np.linalg.norm(X, axis=-1) > 0)
-        uv[~valid] = np.nan
-        return uv, valid
+        out = _poly_image_plane(X, self.poly_full(), self._theta_lut(), jac=jac, clamp=clamp)
+        up, vp, ok = out[:3]
+        uv = np.stack(self.to_pixels(up, vp), -1)
+        valid = np.isfinite(uv).all(-1) & ok
+        if clamp:
+            valid = np.isfinite(uv).all(-1)
+        if not jac:
+            return _finish(uv, valid)
+        J_plane, J_c = out[3], out[4]
+        A = np.array([[self.k, self.s], [0.0, 1.0]])
+        J_X = np.einsum("ij,njk->nik", A, J_plane)
+        J_p = np.zeros((len(X), 2, 4 + self.order))
+        J_p[:, 0, 0] = 1.0
+        J_p[:, 1, 1] = 1.0
+        J_p[:, 0, 2] = up
+        J_p[:, 0, 3] = vp
+        J_a = np.einsum("ij,njk->nik", A, J_c)           # w.r.t. [a0, a1, a2, ...]
+        J_p[:, :, 4] = J_a[:, :, 0]
+        J_p[:, :, 5:] = J_a[:, :, 2:]
+        if clamp:
+            return uv, valid, J_X, J_p
+        return _finish(uv, valid, J_X, J_p)
+
+
+# --------------------------------------------------------------------------- OCamCalib's model
+@dataclass(frozen=True)
+class OCamModel:
+    """Scaramuzza's OCamCalib model in OCamCalib's own frame and semantics (``calib_results.txt``).
+
+    OCamCalib frame: x along image rows, y along columns, the camera looks along -z (ss0 < 0).
+    cam2world: [x', y'] = A^-1 ([row, col] - [xc, yc]), A = [[c, d], [e, 1]]; ray ~ [x', y', ss(rho)].
+    world2cam (exact): the smallest positive root rho of ss(rho) - (z / |(x, y)|) rho = 0, then
+    [row, col] = A [x, y] rho / |(x, y)| + [xc, yc]. Our pixels: u = col, v = row (0-based).
+    ``ss`` are ascending coefficients (ss0, ss1, ...); ``invpol`` the file's world2cam fast
+    polynomial in theta = atan(z / |(x, y)|) (kept for export and :meth:`project_fast`).
+    """
+
+    xc: float                 # row of the centre
+    yc: float                 # column of the centre
+    c: float
+    d: float
+    e: float
+    ss: tuple
+    width: int
+    height: int
+    invpol: tuple = ()
+    _lut: tuple = field(default=None, repr=False, compare=False)
+
+    @property
+    def param_names(self):
+        return ("xc", "yc", "c", "d", "e") + tuple(f"ss{i}" for i in range(len(self.ss)))
+
+    @property
+    def params(self):
+        return np.array([self.xc, self.yc, self.c, self.d, self.e, *self.ss], float)
+
+    def with_params(self, p):
+        p = [float(x) for x in p]
+        return OCamModel(*p[:5], tuple(p[5:]), self.width, self.height, self.invpol)
+
+    def _poly_full(self):  # P = -ss in the looking-along-+Z convention of the shared core
+        return -np.asarray(self.ss, float)
+
+    def _lut_get(self):
+        lut = object.__getattribute__(self, "_lut")
+        if lut is None:
+            lut = _theta_lut(self._poly_full(), 4.0 * float(np.hypot(self.width, self.height)))
+            object.__setattr__(self, "_lut", lut)
+        return lut
+
+    def project(self, X_ocam):
+        return self.project_jac(X_ocam, jac=False)
+
+    def project_jac(self, X_ocam, jac=True):
+        """Exact world2cam of OCamCalib-frame vectors -> (u=col, v=row) and Jacobians."""
+        M = np.atleast_2d(np.asarray(X_ocam, float))
+        X = np.stack([M[:, 1], M[:, 0], -M[:, 2]], -1)      # to the +Z-looking core frame
+        out = _poly_image_plane(X, self._poly_full(), self._lut_get(), jac=jac)
+        yp, xp, ok = out[:3]                                 # core u' = OCam y', v' = OCam x'
+        row = self.c * xp + self.d * yp + self.xc
+        col = self.e * xp + yp + self.yc
+        uv = np.stack([col, row], -1)
+        valid = np.isfinite(uv).all(-1) & ok
+        if not jac:
+            return _finish(uv, valid)
+        J_plane, J_c = out[3], out[4]
+        # (u, v) = (col, row) as functions of core (u', v') = (y', x')
+        A = np.array([[1.0, self.e], [self.d, self.c]])
+        perm = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])   # dX_core/dM
+        J_X = np.einsum("ij,njk,kl->nil", A, J_plane, perm)
+        J_p = np.zeros((len(M), 2, 5 + len(self.ss)))
+        J_p[:, 1, 0] = 1.0                                   # xc -> row
+        J_p[:, 0, 1] = 1.0                                   # yc -> col
+        J_p[:, 1, 2] = xp
+        J_p[:, 1, 3] = yp
+        J_p[:, 0, 4] = xp
+        J_p[:, :, 5:] = -np.einsum("ij,njk->nik", A, J_c)    # P = -ss
+        return _finish(uv, valid, J_X, J_p)
+
+    def unproject(self, uv):
+        """cam2world: pixels (u=col, v=row) -> unit vectors in OCamCalib's frame."""
+        uv = np.atleast_2d(np.asarray(uv, float))
+        row, col = uv[:, 1], uv[:, 0]
+        invdet = 1.0 / (self.c - self.d * self.e)
+        xp = invdet * ((row - self.xc) - self.d * (col - self.yc))
+        yp = invdet * (-self.e * (row - self.xc) + self.c * (col - self.yc))
+        zp = _polyval(np.hypot(xp, yp), np.asarray(self.ss, float))
+        ray = np.stack([xp, yp, zp], -1)
+        return ray / np.linalg.norm(ray, axis=-1, keepdims=True)
+
+    def project_fast(self, X_ocam):
+        """OCamCalib's fast world2cam: rho = invpol(theta), theta = atan(z / |(x, y)|)."""
+        M = np.atleast_2d(np.asarray(X_ocam, float))
+        norm = np.hypot(M[:, 0], M[:, 1])
+        ns = np.where(norm > 0, norm, 1.0)
+        rho = _polyval(np.arctan(M[:, 2] / ns), np.asarray(self.invpol, float))
+        x, y = np.where(norm > 0, M[:, 0] / ns * rho, 0.0), np.where(norm > 0, M[:, 1] / ns * rho, 0.0)
+        return np.stack([x * self.e + y + self.yc, x * self.c + y * self.d + self.xc], -1)
+
+
+def scaramuzza_to_ocam(model: ScaramuzzaModel, invpol=()) -> OCamModel:
+    """The OCamCalib model equal to ``model`` (an exact reparametrisation).
+
+    With x' = k v', y' = k u' (rho_ocam = k rho): col = y' + (s/k) x' + u0, row = (1/k) x' + v0,
+    ss_i = -a_i k^(1-i). OCamCalib frame vector = (Y, X, -Z) of our camera-frame (X, Y, Z)."""
+    k = model.k
+    a_full = model.poly_full()
+    ss = tuple(float(-ai * k ** (1 - i)) for i, ai in enumerate(a_full))
+    return OCamModel(xc=model.v0, yc=model.u0, c=1.0 / k, d=0.0, e=model.s / k, ss=ss,
+                     width=model.width, height=model.height, invpol=tuple(invpol))
+
+
+def camera_to_ocam_frame(X_cam):
+    """Our camera frame (X=col, Y=row, looking +Z) -> OCamCalib's (x=row, y=col, looking -z)."""
+    X = np.atleast_2d(np.asarray(X_cam, float))
+    return np.stack([X[:, 1], X[:, 0], -X[:, 2]], -1)
+
+
+def ocam_to_camera_frame(M):
+    """Inverse of :func:`camera_to_ocam_frame` (the map is its own inverse)."""
+    return camera_to_ocam_frame(M)
+
+
+def fit_invpol(model: OCamModel, max_err_px: float = 1e-3, max_degree: int = 20):
+    """OCamCalib's ``findinvpoly``: fit rho(theta), theta = atan(z/|(x,y)|), over the field the
+    image covers, raising the degree until the max error is below ``max_err_px``.
+    Returns (ascending coefficients, max error in px)."""
+    # theta range from the image corners / edges (rays through the whole sensor)
+    h, w = model.height, model.width
+    g = np.stack(np.meshgrid(np.linspace(0, w - 1, 41), np.linspace(0, h - 1, 41)), -1).reshape(-1, 2)
+    rays = model.unproject(g)
+    th_img = np.arctan(rays[:, 2] / np.hypot(rays[:, 0], rays[:, 1]))
+    th = np.linspace(-np.pi / 2 + 1e-6, min(float(th_img.max()) + 0.02, np.pi / 2 - 1e-3), 2000)
+    M = np.stack([np.cos(th), np.zeros_like(th), np.sin(th)], -1)
+    uv, ok = model.project(M)
+    row = uv[:, 1]
+    rho = np.abs((row - model.xc) / model.c)          # x' = rho along the row axis (y = 0)
+    th, rho = th[ok], rho[ok]
+    best = None
+    for deg in range(2, max_degree + 1):
+        coef = np.polynomial.polynomial.polyfit(th, rho, deg)
+        err = float(np.max(np.abs(_polyval(th, coef) - rho)))
+        if best is None or err < best[1]:
+            best = (coef, err)
+        if err < max_err_px:
+            break
+    return tuple(float(c) for c in best[0]), best[1]
 
 
 # The paper's Table 2 simulation truth (intrinsics)
