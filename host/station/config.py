@@ -1,0 +1,369 @@
+"""Station configuration: the validated, frozen form of a ``station_config/*.yaml`` file.
+
+Load with :func:`load_config`. Every mistake (bad YAML, duplicate key, unknown key, wrong type,
+out-of-range value, unknown driver name, bad driver settings) raises :class:`host.errors.ConfigError`
+naming the file, the key path (``hardware.table.settings.port``), the line and the offending value.
+
+Sections (see docs/STATION.md for every key):
+    station        station id, storage locations (run directories, SQLite), report output
+    simulator      the ``drivers.sim`` simulator host settings (optional; only for simulated stations)
+    hardware       table / heater supplies / sensor: registry driver name + that driver's settings
+    targets        the three heater targets: which supply channel, setpoints and protection
+    guess          rough target layout and camera model (the estimator's initial guess)
+    pose_plan      the table pose grid, order, held-out verification poses, reference (drift) pose
+    thermal        thermal-stability criteria and the maximum heater on-time
+    detection      spot detection method and read-out windows
+    estimator      options passed to the calibration core
+    limits         pass/fail limits with units and marginal bands
+    steps          per-step timeout and retries
+    safety         watchdog and teardown timeouts
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from host.errors import ConfigError
+from host.station.yamlload import line_of, load_yaml, plain
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# --------------------------------------------------------------------------------------------------
+class StationSection(_Model):
+    station_id: str = Field(min_length=1)
+    runs_dir: str = "runs"                       # one directory per unit run below this
+    database: str = "runs/station.sqlite"        # SQLite results store
+    reports_dir: str = "runs/reports"
+    report_formats: tuple[Literal["html", "pdf", "json", "junit"], ...] = ("html", "pdf", "json")
+
+
+class DeviceSection(_Model):
+    """One hardware device: a driver name from ``drivers.registry.BACKENDS[role]`` and its settings
+    (validated against the driver's own settings model when the driver provides one)."""
+
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
+    driver: str = Field(min_length=1)
+    settings: dict[str, Any] = Field(default_factory=dict)
+
+
+class HardwareSection(_Model):
+    table: DeviceSection
+    heaters: tuple[DeviceSection, ...] = Field(min_length=1)
+    sensor: DeviceSection
+
+    @model_validator(mode="after")
+    def _unique_names(self):
+        names = [self.table.name, *(h.name for h in self.heaters), self.sensor.name]
+        dup = {n for n in names if names.count(n) > 1}
+        if dup:
+            raise ValueError(f"device names must be unique, repeated: {sorted(dup)}")
+        return self
+
+
+class TargetSection(_Model):
+    """One heater target (1-based ``target``) and the supply channel that powers it."""
+
+    target: int = Field(ge=1, le=16)
+    supply: str                                   # a hardware.heaters[].name
+    channel: int = Field(ge=1, le=16)             # 1-based, as printed on the supply
+    voltage_v: float = Field(gt=0, le=120)
+    current_limit_a: float = Field(gt=0, le=20)
+    ovp_v: float = Field(gt=0, le=130)
+    ocp_a: float = Field(gt=0, le=25)
+
+    @model_validator(mode="after")
+    def _protection_above_setpoint(self):
+        if self.ovp_v < self.voltage_v:
+            raise ValueError(f"ovp_v ({self.ovp_v}) must be >= voltage_v ({self.voltage_v})")
+        if self.ocp_a < self.current_limit_a:
+            raise ValueError(f"ocp_a ({self.ocp_a}) must be >= current_limit_a ({self.current_limit_a})")
+        return self
+
+
+class GuessSection(_Model):
+    """The estimator's initial guess (paper Table 2 column 'initial guess'): rough site layout."""
+
+    targets: tuple[tuple[float, float, float], ...] = ((0.0, 0.0, 10.0), (0.0, 0.0, 10.0), (0.0, 0.0, 10.0))
+    camera_xyz: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    alpha_deg: float = Field(0.0, ge=-180, le=180)
+    beta_deg: float = Field(0.0, ge=-180, le=180)
+    phi_deg: float = Field(180.0, ge=-360, le=360)
+    u0: float = Field(192.0, ge=0, le=4096)
+    v0: float = Field(144.0, ge=0, le=4096)
+    f_mm: float = Field(2.3, gt=0, le=100)
+    pitch_um: float = Field(17.0, gt=0, le=100)
+    width: int = Field(384, ge=8, le=8192)
+    height: int = Field(288, ge=8, le=8192)
+
+
+class AxisRange(_Model):
+    start_deg: float
+    stop_deg: float
+    step_deg: float = Field(gt=0)
+
+    @model_validator(mode="after")
+    def _ordered(self):
+        if self.stop_deg < self.start_deg:
+            raise ValueError(f"stop_deg ({self.stop_deg}) must be >= start_deg ({self.start_deg})")
+        return self
+
+    def values(self) -> list[float]:
+        n = int(round((self.stop_deg - self.start_deg) / self.step_deg + 1e-9)) + 1
+        return [round(self.start_deg + i * self.step_deg, 9) for i in range(n)]
+
+
+class ReferencePose(_Model):
+    omega_x_deg: float = Field(ge=-180, le=180)
+    omega_z_deg: float = Field(ge=-360, le=360)
+    every_n_poses: int = Field(60, ge=1)          # re-visit period during the sweep
+    max_drift_px: float = Field(0.25, gt=0)       # spot shift vs. the first visit -> FAIL
+
+
+class PosePlanSection(_Model):
+    """The pose grid. The paper: X 0..90 step 5 (outer, 19 values) x Z 0..350 step 10 (inner, 36)."""
+
+    omega_x: AxisRange = AxisRange(start_deg=0, stop_deg=90, step_deg=5)
+    omega_z: AxisRange = AxisRange(start_deg=0, stop_deg=350, step_deg=10)
+    order: Literal["raster", "serpentine"] = "serpentine"   # serpentine: Z reverses each X row
+    holdout_every: int = Field(12, ge=2)          # every n-th pose is held out for verification
+    reference: ReferencePose = ReferencePose(omega_x_deg=60, omega_z_deg=0)
+    full_frame_poses: int = Field(2, ge=0)        # read the whole frame on the first n imaged poses
+    max_poses: int | None = Field(None, ge=1)     # truncate the plan (tests); None = whole plan
+
+
+class ThermalSection(_Model):
+    """Thermal stability: every heater's supply power and every spot's intensity must stay within
+    the relative bands over ``window_s``; ``timeout_s`` -> FAIL naming the heater(s)."""
+
+    sample_period_s: float = Field(5.0, gt=0)
+    window_s: float = Field(60.0, gt=0)
+    max_power_change_rel: float = Field(0.01, gt=0, lt=1)
+    max_intensity_change_rel: float = Field(0.01, gt=0, lt=1)
+    min_power_w: float = Field(1.0, ge=0)         # a heater drawing less than this is not heating
+    timeout_s: float = Field(1800.0, gt=0)
+    max_heater_on_time_s: float = Field(4 * 3600.0, gt=0)
+
+    @model_validator(mode="after")
+    def _window(self):
+        if self.window_s < 2 * self.sample_period_s:
+            raise ValueError("window_s must cover at least two samples (>= 2 * sample_period_s)")
+        if self.timeout_s < self.window_s:
+            raise ValueError(f"timeout_s ({self.timeout_s}) must be >= window_s ({self.window_s})")
+        return self
+
+
+class DetectionSection(_Model):
+    method: Literal["paper", "default"] = "default"
+    window_px: int = Field(24, ge=8, le=128)      # side of the read-out window around a predicted spot
+    min_targets_full_frame: int = Field(1, ge=0)
+
+
+class EstimatorSection(_Model):
+    order: int = Field(4, ge=2, le=8)
+    offset_form: Literal["printed", "correct"] = "correct"
+    b_z_d1: float = Field(10.0, gt=0)
+    loss: Literal["linear", "huber", "soft_l1", "cauchy"] = "linear"
+    f_scale_px: float = Field(1.0, gt=0)
+    max_nfev: int = Field(200, ge=1)
+
+
+class Limit(_Model):
+    """Numeric limits of one measurement. ``marginal_low``/``marginal_high`` lie inside
+    [low, high]: a value between a limit and its marginal bound PASSes flagged marginal."""
+
+    units: str
+    low: float | None = None
+    high: float | None = None
+    marginal_low: float | None = None
+    marginal_high: float | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        if self.low is None and self.high is None:
+            raise ValueError("a limit needs low, high or both")
+        if self.low is not None and self.high is not None and self.low > self.high:
+            raise ValueError(f"low ({self.low}) > high ({self.high})")
+        if self.marginal_low is not None and (self.low is None or self.marginal_low < self.low):
+            raise ValueError("marginal_low must be >= low")
+        if self.marginal_high is not None and (self.high is None or self.marginal_high > self.high):
+            raise ValueError("marginal_high must be <= high")
+        return self
+
+
+def _lim(units, low=None, high=None, ml=None, mh=None) -> Limit:
+    return Limit(units=units, low=low, high=high, marginal_low=ml, marginal_high=mh)
+
+
+class LimitsSection(_Model):
+    fit_mre_px: Limit = _lim("px", high=0.30, mh=0.20)
+    verify_mre_px: Limit = _lim("px", high=0.35, mh=0.25)
+    verify_angular_rms_arcsec: Limit = _lim("arcsec", high=120.0, mh=90.0)
+    target_drift_px: Limit = _lim("px", high=0.25, mh=0.15)
+    n_points: Limit = _lim("count", low=200)
+    #: calibrated parameter ranges (units: px, or 1 for k, s and the polynomial coefficients)
+    parameters: dict[str, Limit] = Field(default_factory=lambda: {
+        "u0": _lim("px", 170, 214), "v0": _lim("px", 124, 164),
+        "k": _lim("1", 0.95, 1.05), "s": _lim("1", -0.05, 0.05),
+        "a0": _lim("px", 120, 155)})
+
+
+class StepOptions(_Model):
+    timeout_s: float = Field(600.0, gt=0)
+    retries: int = Field(0, ge=0, le=10)
+    retry_delay_s: float = Field(0.0, ge=0)
+
+
+class SafetySection(_Model):
+    watchdog_period_s: float = Field(0.5, gt=0)
+    #: no heartbeat from the sequence for this long -> the watchdog forces heaters off
+    heartbeat_timeout_s: float = Field(120.0, gt=0)
+    teardown_timeout_s: float = Field(15.0, gt=0)
+    home_timeout_s: float = Field(300.0, gt=0)
+    move_timeout_s: float = Field(120.0, gt=0)
+
+
+class StationConfig(_Model):
+    station: StationSection
+    simulator: dict[str, Any] | None = None
+    hardware: HardwareSection
+    targets: tuple[TargetSection, ...] = Field(min_length=1)
+    guess: GuessSection = GuessSection()
+    pose_plan: PosePlanSection = PosePlanSection()
+    thermal: ThermalSection = ThermalSection()
+    detection: DetectionSection = DetectionSection()
+    estimator: EstimatorSection = EstimatorSection()
+    limits: LimitsSection = LimitsSection()
+    steps: dict[str, StepOptions] = Field(default_factory=dict)
+    safety: SafetySection = SafetySection()
+
+    @field_validator("targets")
+    @classmethod
+    def _targets_unique(cls, v):
+        ids = [t.target for t in v]
+        if sorted(ids) != list(range(1, len(ids) + 1)):
+            raise ValueError(f"targets must be numbered 1..{len(ids)} once each, got {ids}")
+        chans = [(t.supply, t.channel) for t in v]
+        if len(set(chans)) != len(chans):
+            raise ValueError("two targets share one supply channel")
+        return v
+
+    @model_validator(mode="after")
+    def _cross(self):
+        heaters = {h.name for h in self.hardware.heaters}
+        for t in self.targets:
+            if t.supply not in heaters:
+                raise ValueError(f"target {t.target}: supply {t.supply!r} is not one of "
+                                 f"hardware.heaters {sorted(heaters)}")
+        if len(self.guess.targets) != len(self.targets):
+            raise ValueError(f"guess.targets has {len(self.guess.targets)} entries for "
+                             f"{len(self.targets)} targets")
+        return self
+
+    def step(self, name: str) -> StepOptions:
+        """Options of step ``name`` (defaults if the config does not mention it)."""
+        return self.steps.get(name, StepOptions())
+
+    def target_heater(self, target: int) -> TargetSection:
+        return next(t for t in self.targets if t.target == target)
+
+
+# --------------------------------------------------------------------------------------------------
+class LoadedConfig:
+    """A validated config plus where it came from: the raw text, its hash and its plain data."""
+
+    def __init__(self, config: StationConfig, path: Path, text: str, data: dict):
+        self.config = config
+        self.path = path
+        self.text = text
+        self.data = data
+        self.sha256 = hashlib.sha256(text.encode()).hexdigest()
+
+    def snapshot_json(self) -> str:
+        return json.dumps(self.data, indent=2, sort_keys=True)
+
+
+def _key_path(loc) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out
+
+
+def _raise_validation(exc: ValidationError, path: Path, data, prefix: tuple = ()):
+    err = exc.errors()[0]
+    loc = prefix + tuple(p for p in err["loc"] if not (isinstance(p, str) and p.startswith("function-")))
+    msg = err["msg"]
+    if err["type"] == "extra_forbidden":
+        msg = "unknown key"
+    elif err["type"] == "missing":
+        msg = "required key is missing"
+    more = f" (and {len(exc.errors()) - 1} more problems)" if len(exc.errors()) > 1 else ""
+    value = err.get("input") if err["type"] not in ("missing",) else None
+    if isinstance(value, dict):
+        value = None
+    raise ConfigError(msg + more, path=str(path), field=_key_path(loc) or "<top>", value=value,
+                      line=line_of(data, loc)) from None
+
+
+def _validate_driver_settings(cfg: StationConfig, path: Path, data):
+    """Check each device's driver name against the registry and its settings against the driver's
+    own pydantic settings model (class attribute ``Settings`` or ``settings_model``) if it has one."""
+    from drivers import registry
+    from drivers.errors import DriverConfigError
+
+    devices = [("table", ("hardware", "table"), cfg.hardware.table)]
+    devices += [("heater", ("hardware", "heaters", i), h) for i, h in enumerate(cfg.hardware.heaters)]
+    devices.append(("sensor", ("hardware", "sensor"), cfg.hardware.sensor))
+    for role, loc, dev in devices:
+        if not registry.BACKENDS.get(role):
+            continue  # that role's drivers have not been registered in this build
+        try:
+            cls = registry.driver_class(role, dev.driver)
+        except DriverConfigError as exc:
+            raise ConfigError(str(exc), path=str(path), field=_key_path(loc + ("driver",)),
+                              value=dev.driver, line=line_of(data, loc + ("driver",))) from None
+        model = getattr(cls, "Settings", None) or getattr(cls, "settings_model", None)
+        if isinstance(model, type) and issubclass(model, BaseModel):
+            try:
+                model.model_validate(dev.settings)
+            except ValidationError as exc:
+                _raise_validation(exc, path, data, loc + ("settings",))
+
+
+def parse_config(text: str, path: str | Path = "<config>", *, check_drivers: bool = True) -> LoadedConfig:
+    path = Path(path)
+    data = load_yaml(text, str(path))
+    if not isinstance(data, dict):
+        raise ConfigError("the file must be a YAML mapping of sections", path=str(path))
+    try:
+        cfg = StationConfig.model_validate(data)
+    except ValidationError as exc:
+        _raise_validation(exc, path, data)
+    if check_drivers:
+        _validate_driver_settings(cfg, path, data)
+    return LoadedConfig(cfg, path, text, plain(data))
+
+
+def load_config(path: str | Path, *, check_drivers: bool = True) -> LoadedConfig:
+    """Read and validate a station config file. Raises ConfigError (exit code 2 in the CLI)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError("config file not found", path=str(path)) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"cannot read config file: {exc}", path=str(path)) from exc
+    return parse_config(text, path, check_drivers=check_drivers)
+
+
+DEFAULT_CONFIG = Path("station_config/sim.yaml")

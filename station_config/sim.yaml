@@ -1,0 +1,100 @@
+# The default station: every device is a wire-level simulator (drivers/sim) on 127.0.0.1.
+# Endpoints (ports) are ephemeral: `irhs run`/`irhs demo` start the simulators from the
+# `simulator:` section and fill each device's host/port (or CAN channel) in from what they report.
+# Every key is documented in docs/STATION.md.
+station:
+  station_id: SIM-STATION-01
+  runs_dir: runs
+  database: runs/station.sqlite
+  reports_dir: runs/reports
+  report_formats: [html, pdf, json]
+
+simulator:
+  time_scale: 0          # 0: instant virtual clock (tests, demo); 1: real time
+
+hardware:
+  table:
+    name: table
+    driver: modbus_tcp
+    settings: {host: 127.0.0.1, port: 0}
+  heaters:
+    - name: supply1
+      driver: scpi
+      settings: {host: 127.0.0.1, port: 0}
+  sensor:
+    name: sensor
+    driver: uds_can
+    settings: {interface: slcan, channel: "socket://127.0.0.1:0", bitrate: 1000000}
+
+targets:   # 1-based targets, 1-based supply channels
+  - {target: 1, supply: supply1, channel: 1, voltage_v: 12.0, current_limit_a: 1.5, ovp_v: 13.0, ocp_a: 1.8}
+  - {target: 2, supply: supply1, channel: 2, voltage_v: 12.0, current_limit_a: 1.5, ovp_v: 13.0, ocp_a: 1.8}
+  - {target: 3, supply: supply1, channel: 3, voltage_v: 12.0, current_limit_a: 1.5, ovp_v: 13.0, ocp_a: 1.8}
+
+guess:     # paper Table 2, initial guesses
+  targets: [[0, 0, 10], [0, 0, 10], [0, 0, 10]]
+  camera_xyz: [0, 0, 1]
+  alpha_deg: 0
+  beta_deg: 0
+  phi_deg: 180
+  u0: 192
+  v0: 144
+  f_mm: 2.3
+  pitch_um: 17
+
+pose_plan:  # the paper's plan: 19 x 36 = 684 poses
+  omega_x: {start_deg: 0, stop_deg: 90, step_deg: 5}
+  omega_z: {start_deg: 0, stop_deg: 350, step_deg: 10}
+  order: serpentine
+  holdout_every: 12
+  reference: {omega_x_deg: 60, omega_z_deg: 0, every_n_poses: 60, max_drift_px: 0.25}
+  full_frame_poses: 2
+
+thermal:
+  sample_period_s: 5
+  window_s: 60
+  max_power_change_rel: 0.01
+  max_intensity_change_rel: 0.01
+  min_power_w: 1.0
+  timeout_s: 1800
+  max_heater_on_time_s: 14400
+
+detection:
+  method: default
+  window_px: 24
+
+estimator:
+  order: 4
+  offset_form: correct
+  b_z_d1: 10
+  loss: linear
+
+limits:
+  fit_mre_px: {units: px, high: 0.30, marginal_high: 0.20}
+  verify_mre_px: {units: px, high: 0.35, marginal_high: 0.25}
+  verify_angular_rms_arcsec: {units: arcsec, high: 120, marginal_high: 90}
+  target_drift_px: {units: px, high: 0.25, marginal_high: 0.15}
+  n_points: {units: count, low: 200}
+  parameters:
+    u0: {units: px, low: 170, high: 214}
+    v0: {units: px, low: 124, high: 164}
+    k: {units: "1", low: 0.95, high: 1.05}
+    s: {units: "1", low: -0.05, high: 0.05}
+    a0: {units: px, low: 120, high: 155}
+
+steps:     # per-step timeout and retries (a step not listed: 600 s, no retry)
+  identify: {timeout_s: 20, retries: 2, retry_delay_s: 0.5}
+  home: {timeout_s: 300, retries: 1}
+  heaters_on: {timeout_s: 30}
+  thermal_stability: {timeout_s: 2400}
+  sweep: {timeout_s: 36000}
+  calibrate: {timeout_s: 300}
+  upload: {timeout_s: 120, retries: 1}
+  verify: {timeout_s: 600}
+
+safety:
+  watchdog_period_s: 0.5
+  heartbeat_timeout_s: 120
+  teardown_timeout_s: 15
+  home_timeout_s: 300
+  move_timeout_s: 120
