@@ -1,0 +1,162 @@
+"""The simulator host's control channel: JSON lines over a loopback TCP socket.
+
+Request ``{"op": NAME, ...}`` -> reply ``{"ok": true, "result": ...}`` or ``{"ok": false, "error": TEXT}``.
+
+    ping                                   -> "pong"
+    state                                  -> world.state() (axes, heaters, virtual time, faults)
+    set_fault   {"fault": FaultSpec}       -> null
+    clear_faults                           -> null
+    advance     {"dt_s": s}                -> virtual now_s
+    sleep       {"dt_s": s}                -> virtual now_s (instant at time_scale 0, else waits)
+    settle_heaters {"tol_c": c, "max_s": s} -> {"advanced_s", "stable"}
+    endpoints                              -> the device endpoints
+    shutdown                               -> null, then the host exits
+"""
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+
+from pydantic import ValidationError
+
+
+class ControlServer:
+    def __init__(self, world, endpoints: dict, on_shutdown):
+        self.world = world
+        self.endpoints = endpoints
+        self.on_shutdown = on_shutdown
+        self._server = None
+
+    async def start(self) -> dict:
+        self._server = await asyncio.start_server(self._serve, self.world.cfg.host, 0)
+        return {"host": self.world.cfg.host, "port": self._server.sockets[0].getsockname()[1]}
+
+    async def stop(self) -> None:
+        if self._server is not None:
+            self._server.close()
+            self._server = None
+
+    async def _serve(self, reader, writer):
+        try:
+            while raw := await reader.readline():
+                try:
+                    req = json.loads(raw)
+                    result = await self._dispatch(req)
+                    reply = {"ok": True, "result": result}
+                except ValidationError as exc:
+                    reply = {"ok": False, "error": f"bad fault: {exc.errors()[0]['msg']}"}
+                except (ValueError, KeyError, TypeError) as exc:
+                    reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+                writer.write((json.dumps(reply) + "\n").encode())
+                await writer.drain()
+                if reply.get("ok") and req.get("op") == "shutdown":
+                    self.on_shutdown()
+        except ConnectionError:
+            pass
+        finally:
+            writer.close()
+
+    async def _dispatch(self, req: dict):
+        op = req.get("op")
+        w = self.world
+        if op == "ping":
+            return "pong"
+        if op == "state":
+            return w.state()
+        if op == "set_fault":
+            w.set_fault(req["fault"])
+            return None
+        if op == "clear_faults":
+            w.clear_faults()
+            return None
+        if op == "advance":
+            return w.advance(float(req["dt_s"]))
+        if op == "sleep":
+            await w.clock.async_sleep(float(req["dt_s"]))
+            return w.clock.now_s()
+        if op == "settle_heaters":
+            return w.settle_heaters(float(req.get("tol_c", 0.5)), float(req.get("max_s", 3600.0)))
+        if op == "endpoints":
+            return self.endpoints
+        if op == "shutdown":
+            return None
+        raise ValueError(f"unknown op {op!r}")
+
+
+class ControlError(RuntimeError):
+    """The simulator host refused a control request, or cannot be reached."""
+
+
+class ControlClient:
+    """Blocking client of the control channel (for tests, the station and ``irhs sim status``)."""
+
+    def __init__(self, host: str, port: int, timeout_s: float = 10.0):
+        self.host, self.port, self.timeout_s = host, port, timeout_s
+        self._sock = None
+        self._file = None
+
+    def _connect(self):
+        if self._sock is None:
+            try:
+                self._sock = socket.create_connection((self.host, self.port), timeout=self.timeout_s)
+            except OSError as exc:
+                raise ControlError(f"cannot reach the simulator control channel at "
+                                   f"{self.host}:{self.port}: {exc}") from exc
+            self._file = self._sock.makefile("rwb")
+
+    def call(self, op: str, **kwargs):
+        self._connect()
+        try:
+            self._file.write((json.dumps({"op": op, **kwargs}) + "\n").encode())
+            self._file.flush()
+            raw = self._file.readline()
+        except OSError as exc:
+            self.close()
+            raise ControlError(f"control channel {self.host}:{self.port}: {exc}") from exc
+        if not raw:
+            self.close()
+            raise ControlError(f"control channel {self.host}:{self.port} closed")
+        reply = json.loads(raw)
+        if not reply["ok"]:
+            raise ControlError(f"simulator refused {op!r}: {reply['error']}")
+        return reply["result"]
+
+    def close(self):
+        if self._sock is not None:
+            try:
+                self._file.close()
+                self._sock.close()
+            finally:
+                self._sock = self._file = None
+
+    # -- convenience -------------------------------------------------------------------------------
+    def ping(self) -> bool:
+        return self.call("ping") == "pong"
+
+    def state(self) -> dict:
+        return self.call("state")
+
+    def set_fault(self, kind: str | None = None, **fields) -> None:
+        """``set_fault("stall", axis="x")`` or ``set_fault(fault={...})``."""
+        fault = fields.pop("fault", None) or {"kind": kind, **fields}
+        self.call("set_fault", fault=fault)
+
+    def clear_faults(self) -> None:
+        self.call("clear_faults")
+
+    def advance(self, dt_s: float) -> float:
+        return self.call("advance", dt_s=dt_s)
+
+    def sleep(self, dt_s: float) -> float:
+        return self.call("sleep", dt_s=dt_s)
+
+    def settle_heaters(self, tol_c: float = 0.5, max_s: float = 3600.0) -> dict:
+        return self.call("settle_heaters", tol_c=tol_c, max_s=max_s)
+
+    def now_s(self) -> float:
+        return self.state()["time_s"]
+
+    def table_pose_deg(self) -> tuple[float, float]:
+        t = self.state()["table"]
+        return t["omega_x_deg"], t["omega_z_deg"]

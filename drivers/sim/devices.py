@@ -1,0 +1,62 @@
+"""Registry of simulated device kinds (the extension point of the simulator host).
+
+``DEVICE_KINDS[kind] = (module, factory, options_model)``, imported lazily. A factory is called as
+``factory(world, device_config)`` (``device_config`` a :class:`drivers.sim.config.DeviceConfig`;
+its kind-specific keys via ``device_config.options()``) and returns an object with
+
+    async start() -> dict     # starts listening on 127.0.0.1, port 0; returns its endpoint
+                              # (at least "host" and "port"; "url" for pyserial-style URLs)
+    async stop() -> None
+
+``options_model`` (a pydantic model, or None) validates the kind-specific keys when the SimConfig
+is loaded. A new kind (the sensor simulator's "sensor_slcan") adds one line here, or calls
+:func:`register_device_kind` before the host starts.
+"""
+from __future__ import annotations
+
+import importlib
+
+from pydantic import ValidationError
+
+DEVICE_KINDS: dict[str, tuple[str, str, str | None]] = {
+    "table_modbus_tcp": ("drivers.sim.modbus_servers", "create_table_tcp", "TableModbusOptions"),
+    "table_rtu": ("drivers.sim.modbus_servers", "create_table_rtu", "TableModbusOptions"),
+    "table_ascii": ("drivers.sim.line_servers", "create_table_ascii", "LineOptions"),
+    "supply_scpi": ("drivers.sim.line_servers", "create_supply_scpi", "LineOptions"),
+    "supply_rd60xx": ("drivers.sim.modbus_servers", "create_rd60xx", "Rd60xxOptions"),
+    # the sensor simulator (another engineer): module drivers/sim/sensor_slcan.py
+    "sensor_slcan": ("drivers.sim.sensor_slcan", "create_device", "SensorSlcanOptions"),
+}
+
+
+def register_device_kind(kind: str, module: str, factory: str, options_model: str | None = None) -> None:
+    DEVICE_KINDS[kind] = (module, factory, options_model)
+
+
+def _load(kind: str):
+    try:
+        module_name, factory_name, options_name = DEVICE_KINDS[kind]
+    except KeyError:
+        raise ValueError(f"unknown device kind {kind!r} (known: {', '.join(sorted(DEVICE_KINDS))})") from None
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ValueError(f"device kind {kind!r} cannot be loaded: {exc}") from exc
+    return getattr(module, factory_name), (getattr(module, options_name) if options_name else None)
+
+
+def validate_device(dev, where: str = "device") -> None:
+    """Check ``dev.kind`` is known and its options validate; ValueError naming the key otherwise."""
+    _factory, options_model = _load(dev.kind)
+    if options_model is not None:
+        try:
+            options_model.model_validate(dev.options())
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            loc = ".".join(str(p) for p in first["loc"])
+            raise ValueError(f"{where} ({dev.name}, kind {dev.kind}): option {loc!r}: {first['msg']}") from None
+
+
+def create_device(world, dev):
+    factory, _ = _load(dev.kind)
+    return factory(world, dev)

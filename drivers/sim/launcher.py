@@ -1,0 +1,115 @@
+"""Start the simulator host out of process and talk to it: :func:`start_simulators`.
+
+    with start_simulators(SimConfig(time_scale=0)) as sim:
+        ep = sim.endpoints["table_tcp"]            # {"kind", "host", "port", ...}
+        sim.control.set_fault("stall", axis="x")
+        sim.control.state()["table"]["moving"]
+"""
+from __future__ import annotations
+
+import json
+import os
+import select
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+
+from drivers.sim.config import SimConfig
+from drivers.sim.control import ControlClient, ControlError
+
+
+class SimStartError(RuntimeError):
+    """The simulator host did not come up (its own message is included)."""
+
+
+@dataclass
+class SimHandle:
+    """A running simulator host: its endpoints, a control client, ``stop()``; a context manager."""
+
+    process: subprocess.Popen
+    endpoints: dict
+    control_endpoint: dict
+    config: SimConfig
+    control: ControlClient = field(init=False)
+
+    def __post_init__(self):
+        self.control = ControlClient(self.control_endpoint["host"], self.control_endpoint["port"])
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid
+
+    def endpoint(self, name: str) -> dict:
+        try:
+            return self.endpoints[name]
+        except KeyError:
+            raise KeyError(f"no simulated device {name!r} (have: {', '.join(self.endpoints)})") from None
+
+    def running(self) -> bool:
+        return self.process.poll() is None
+
+    def stop(self, timeout_s: float = 5.0) -> int:
+        """Ask the host to shut down; terminate (then kill) it if it does not. Returns its exit code."""
+        if self.process.poll() is None:
+            try:
+                self.control.call("shutdown")
+            except (ControlError, OSError, ValueError):
+                pass
+            try:
+                self.process.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.process.terminate()
+                try:
+                    self.process.wait(timeout_s)
+                except subprocess.TimeoutExpired:
+                    self.process.kill()
+                    self.process.wait()
+        self.control.close()
+        for stream in (self.process.stdout, self.process.stderr, self.process.stdin):
+            if stream:
+                stream.close()
+        return self.process.returncode
+
+    def __enter__(self) -> "SimHandle":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def start_simulators(sim_config: SimConfig | dict | None = None) -> SimHandle:
+    """Spawn the simulator host, wait until every endpoint listens, return its handle."""
+    cfg = SimConfig.model_validate(sim_config or {})
+    env = dict(os.environ)
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    proc = subprocess.Popen([sys.executable, "-m", "drivers.sim.host"], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    proc.stdin.write(cfg.model_dump_json().encode())
+    proc.stdin.close()
+    deadline = time.monotonic() + cfg.start_timeout_s
+    line = b""
+    while not line.endswith(b"\n"):
+        left = deadline - time.monotonic()
+        if left <= 0 or proc.poll() is not None and not select.select([proc.stdout], [], [], 0)[0]:
+            break
+        ready, _, _ = select.select([proc.stdout], [], [], min(left, 0.5))
+        if ready:
+            chunk = os.read(proc.stdout.fileno(), 65536)
+            if not chunk:
+                break
+            line += chunk
+    try:
+        msg = json.loads(line) if line.strip() else None
+    except json.JSONDecodeError:
+        msg = None
+    if not msg or not msg.get("ready"):
+        proc.kill()
+        proc.wait()
+        err = proc.stderr.read().decode(errors="replace").strip().splitlines()[-3:]
+        why = (msg or {}).get("error") or " | ".join(err) or "no ready line"
+        for stream in (proc.stdout, proc.stderr):
+            stream.close()
+        raise SimStartError(f"simulator host did not start: {why}")
+    return SimHandle(proc, msg["endpoints"], msg["control"], cfg)
