@@ -159,6 +159,8 @@ class RunRecord(_Rec):
     config: ConfigInfo
     resumed: int = 0                          # how many times this run was resumed
     steps: list[StepRecord] = Field(default_factory=list)
+    #: steps of earlier attempts of this run that a crash interrupted (kept, never re-counted)
+    interrupted_steps: list[StepRecord] = Field(default_factory=list)
     attachments: list[Attachment] = Field(default_factory=list)
     upload: UploadInfo | None = None
     #: cycle time: simulated/real hardware seconds (virtual clock) and host wall seconds

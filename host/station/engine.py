@@ -1,0 +1,349 @@
+"""The sequence engine: runs a sequence's steps with setup / main / teardown, records measurements
+with numeric limits, handles retries and timeouts from the config, keeps the journal, and drives
+the safe state on every exit path.
+
+Outcomes (measurement, step, run): PASS / FAIL / ERROR / ABORTED (steps also SKIPPED).
+* a measurement outside its limits -> the step FAILs (a recorded outcome, not an exception);
+* ``ctx.fail(msg)`` -> the step FAILs with that message;
+* an exception -> ERROR (a driver fault, a watchdog trip, a bug), Ctrl-C / SIGTERM -> ABORTED;
+* a step that does not PASS ends the run: the safe state is driven at once, later steps are
+  SKIPPED except ``always`` steps (cleanup, e.g. heaters off), which run with the teardown timeout.
+Retries: a step is re-run (setup again) up to ``steps.<name>.retries`` times when it raised a
+:class:`drivers.errors.CommsError` or hit its timeout; a FAIL or a hardware fault is never retried.
+
+The record (record.json) is written atomically after every step and each step is journaled, so a
+crash loses nothing finished; see :mod:`host.station.store`.
+"""
+from __future__ import annotations
+
+import time
+import traceback
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+from drivers.errors import CommsError, DriverError, HardwareFault
+from host import __version__
+from host.errors import StationError
+from host.station.record import (ErrorInfo, FailureReason, MeasurementRecord, Outcome, RunRecord,
+                                 StepRecord, evaluate, evaluate_limit, now_iso)
+from host.station.safety import (StepTimeout, Terminated, WatchdogTrip, deferred_interrupts,
+                                 install_signal_handlers, _call_with_timeout)
+
+
+class StepFailed(Exception):
+    """Raised by ``ctx.fail``: the step FAILs with this message (optionally naming a measurement)."""
+
+    def __init__(self, message: str, measurement: str | None = None):
+        super().__init__(message)
+        self.measurement = measurement
+
+
+@dataclass
+class Step:
+    """One step. ``main(ctx)`` does the work; ``setup``/``teardown`` (optional) bracket it;
+    ``teardown`` runs on every exit of the step, with the teardown timeout.
+    ``always``: run even when an earlier step ended the run (cleanup steps)."""
+
+    name: str
+    main: Callable[["StepContext"], Any]
+    setup: Callable[["StepContext"], Any] | None = None
+    teardown: Callable[["StepContext"], Any] | None = None
+    always: bool = False
+    description: str = ""
+
+
+@dataclass
+class StepContext:
+    """What a step sees: the config, the hardware, the run's state and the recording helpers."""
+
+    engine: "Engine"
+    step: StepRecord
+    state: dict = field(default_factory=dict)
+
+    @property
+    def cfg(self):
+        return self.engine.cfg
+
+    @property
+    def hw(self):
+        return self.engine.hw
+
+    @property
+    def run_dir(self):
+        return self.engine.run_dir
+
+    @property
+    def record(self) -> RunRecord:
+        return self.engine.record
+
+    @property
+    def safety(self):
+        return self.engine.safety
+
+    @property
+    def clock(self):
+        return self.engine.clock
+
+    def emit(self, kind: str, message: str = "", **data):
+        self.engine.emit(kind, message, step=self.step.name, **data)
+
+    def heartbeat(self) -> None:
+        if self.engine.safety is not None:
+            self.engine.safety.heartbeat()
+
+    def progress(self, task: str, done: int, total: int, detail: str = "") -> None:
+        self.heartbeat()
+        self.engine.emit("progress", task=task, done=done, total=total, detail=detail)
+
+    def measure(self, name: str, value, limit=None, *, units: str | None = None, low=None,
+                high=None, marginal_low=None, marginal_high=None,
+                description: str = "") -> MeasurementRecord:
+        """Record a measurement against a config ``Limit`` (or explicit bounds)."""
+        if limit is not None:
+            m = evaluate_limit(name, value, limit, description)
+        else:
+            m = evaluate(name, value, units=units or "1", low=low, high=high,
+                         marginal_low=marginal_low, marginal_high=marginal_high,
+                         description=description)
+        # a retried step records each measurement once (the last attempt's value)
+        self.step.measurements = [x for x in self.step.measurements if x.name != name] + [m]
+        tag = m.outcome.value + (" (marginal)" if m.marginal else "")
+        val = "None" if m.value is None else f"{m.value:.6g}"
+        self.emit("measurement", f"  {name} = {val} {m.units} [{m.low}, {m.high}] {tag}",
+                  measurement=m.model_dump(mode="json"))
+        return m
+
+    def fail(self, message: str, measurement: str | None = None):
+        raise StepFailed(message, measurement)
+
+
+def _error_info(exc: BaseException) -> ErrorInfo:
+    return ErrorInfo(type=type(exc).__name__, message=str(exc) or type(exc).__name__,
+                     fault=getattr(exc, "fault", None), device=getattr(exc, "device", None))
+
+
+class Engine:
+    """Runs one unit's sequence. ``hw`` is the opened hardware bundle (or None in unit tests),
+    ``safety`` a started :class:`host.station.safety.SafetyController`, ``run_dir`` a
+    :class:`host.station.store.RunDir`, ``store`` the SQLite :class:`host.station.store.Store`."""
+
+    def __init__(self, cfg, record: RunRecord, run_dir, *, hw=None, safety=None, events=None,
+                 store=None, clock=None, state: dict | None = None):
+        self.cfg = cfg
+        self.record = record
+        self.run_dir = run_dir
+        self.hw = hw
+        self.safety = safety
+        self.events = events
+        self.store = store
+        self.clock = clock
+        self.state = state if state is not None else {}
+        self._ended = False
+        self._aborted = False
+        self.teardown_timeout_s = cfg.safety.teardown_timeout_s
+
+    def emit(self, kind: str, message: str = "", **data):
+        if self.events is not None:
+            self.events.emit(kind, message, **data)
+
+    # ---------------------------------------------------------------------------------- the run
+    def run(self, steps: list[Step]) -> Outcome:
+        """Run the steps; always ends in the safe state and a final record. Returns the outcome.
+        Ctrl-C / SIGTERM become ABORTED (not re-raised): the caller sees ``record.outcome``."""
+        restore = install_signal_handlers(self.safety, self.emit)
+        wall0 = time.monotonic()
+        virt0 = self.clock.now_s() if self.clock is not None else None
+        self.emit("run_start", f"run {self.record.run_id}: {self.record.sequence} of unit "
+                  f"{self.record.dut_id}", serial=self.record.dut_id, sequence=self.record.sequence)
+        try:
+            for step in steps:
+                try:
+                    if self._ended and not step.always:
+                        self._skip(step)
+                        continue
+                    self._run_step(step)
+                except (KeyboardInterrupt, Terminated) as exc:
+                    # an interrupt between steps (outside a step's own handling)
+                    self._aborted = self._ended = True
+                    self._note_abort(exc)
+        finally:
+            with deferred_interrupts(self.emit) as d:
+                self._final_safe_state()
+                self._finish(wall0, virt0)
+                if d.received:
+                    self._aborted = True
+            restore()
+        return self.record.outcome
+
+    def _note_abort(self, exc):
+        self.emit("info", f"aborted by {type(exc).__name__}")
+
+    def _skip(self, step: Step):
+        rec = StepRecord(name=step.name, outcome=Outcome.SKIPPED, start_time=now_iso(),
+                         end_time=now_iso(), duration_s=0.0, attempts=0,
+                         message="not run: an earlier step ended the run")
+        self.record.steps.append(rec)
+        self._persist_step(rec)
+
+    def _run_step(self, step: Step) -> StepRecord:
+        opts = self.cfg.step(step.name)
+        rec = StepRecord(name=step.name, outcome=Outcome.PASS, start_time=now_iso())
+        self.record.steps.append(rec)
+        ctx = StepContext(self, rec, self.state)
+        t0 = time.monotonic()
+        self.emit("step_start", f"step {step.name} ...", step=step.name)
+        attempts = 0
+        while True:
+            attempts += 1
+            rec.attempts = attempts
+            rec.error, rec.message = None, ""
+            outcome, exc = self._attempt(step, ctx, opts.timeout_s if not step.always
+                                         else max(opts.timeout_s, self.teardown_timeout_s))
+            retryable = isinstance(exc, (CommsError, StepTimeout)) and not isinstance(exc, HardwareFault)
+            if outcome is Outcome.ERROR and retryable and attempts <= opts.retries:
+                self.emit("step_retry", f"step {step.name}: {exc}; retry {attempts}/{opts.retries}",
+                          step=step.name, attempt=attempts)
+                if opts.retry_delay_s:
+                    time.sleep(opts.retry_delay_s)
+                continue
+            break
+        meas = [m.outcome for m in rec.measurements]
+        if outcome is Outcome.PASS:
+            outcome = Outcome.combine(meas)
+            if outcome is Outcome.FAIL and not rec.message:
+                bad = next(m for m in rec.measurements if m.outcome is Outcome.FAIL)
+                rec.message = (f"{bad.name} = {bad.value} {bad.units} outside "
+                               f"[{bad.low}, {bad.high}]")
+        rec.outcome = outcome
+        rec.end_time = now_iso()
+        rec.duration_s = round(time.monotonic() - t0, 3)
+        self.emit("step_end", f"step {step.name}: {outcome.value}"
+                  + (f" ({rec.message})" if rec.message else ""), step=step.name,
+                  outcome=outcome.value, duration_s=rec.duration_s)
+        if outcome is not Outcome.PASS:
+            self._ended = True
+            if outcome is Outcome.ABORTED:
+                self._aborted = True
+            if self.record.failure is None:
+                self.record.failure = self._failure_reason(rec)
+            # heaters off and table stopped right away, before any later (cleanup) step
+            if self.safety is not None:
+                with deferred_interrupts(self.emit):
+                    self.safety.safe_state(f"step {step.name} {outcome.value}")
+        self._persist_step(rec)
+        return rec
+
+    def _attempt(self, step: Step, ctx: StepContext, timeout_s: float):
+        """One try of setup + main (+ teardown, always). Returns (outcome, exception or None)."""
+        outcome, err = Outcome.PASS, None
+        if self.safety is not None:
+            self.safety.set_deadline(step.name, timeout_s)
+        try:
+            if step.setup is not None:
+                step.setup(ctx)
+            step.main(ctx)
+        except StepFailed as exc:
+            outcome = Outcome.FAIL
+            ctx.step.message = str(exc)
+            ctx.step.data.setdefault("failed_measurement", exc.measurement)
+        except (KeyboardInterrupt, Terminated) as exc:
+            outcome, err = Outcome.ABORTED, exc
+            ctx.step.error = ErrorInfo(type=type(exc).__name__,
+                                       message="operator abort (Ctrl-C)" if isinstance(exc, KeyboardInterrupt)
+                                       else "terminated (SIGTERM)")
+            ctx.step.message = ctx.step.error.message
+        except WatchdogTrip as exc:
+            outcome, err = Outcome.ERROR, exc
+            ctx.step.error = _error_info(exc)
+            ctx.step.message = f"watchdog: {exc}"
+        except (DriverError, StationError) as exc:
+            outcome, err = Outcome.ERROR, exc
+            ctx.step.error = _error_info(exc)
+            ctx.step.message = f"{type(exc).__name__}: {exc}"
+        except Exception as exc:  # a bug: recorded with its traceback in the event log
+            outcome, err = Outcome.ERROR, exc
+            ctx.step.error = _error_info(exc)
+            ctx.step.message = f"internal error {type(exc).__name__}: {exc}"
+            self.emit("error", f"step {step.name}: internal error", traceback=traceback.format_exc())
+        finally:
+            if self.safety is not None:
+                self.safety.clear_deadline()
+            if step.teardown is not None:
+                with deferred_interrupts(self.emit) as d:
+                    self._teardown(step, ctx)
+                if d.received and outcome is Outcome.PASS:
+                    outcome = Outcome.ABORTED
+                    ctx.step.message = "operator abort during teardown"
+        return outcome, err
+
+    def _teardown(self, step: Step, ctx: StepContext):
+        ok, res = _call_with_timeout(lambda: step.teardown(ctx), self.teardown_timeout_s)
+        if not ok:
+            self.emit("warning", f"step {step.name}: teardown failed: {res}", step=step.name)
+            ctx.step.data["teardown_error"] = str(res)
+
+    def _failure_reason(self, rec: StepRecord) -> FailureReason:
+        bad = next((m for m in rec.measurements if m.outcome is Outcome.FAIL), None)
+        named = rec.data.get("failed_measurement")
+        if named:
+            bad = next((m for m in rec.measurements if m.name == named), bad)
+        if bad is not None and rec.outcome is Outcome.FAIL:
+            return FailureReason(step=rec.name, measurement=bad.name, value=bad.value, low=bad.low,
+                                 high=bad.high, units=bad.units, message=rec.message)
+        return FailureReason(step=rec.name, message=rec.message or rec.outcome.value)
+
+    def _persist_step(self, rec: StepRecord):
+        if self.run_dir is not None:
+            self.run_dir.journal("step_done", step=rec.name, outcome=rec.outcome.value)
+            self.run_dir.write_record(self.record)
+
+    def _final_safe_state(self):
+        if self.safety is None:
+            return
+        problems = self.safety.safe_state("end of run")
+        if problems:
+            self.record.summary["safe_state_problems"] = problems
+            if self.record.failure is None:
+                self.record.failure = FailureReason(step="safe_state",
+                                                    message="; ".join(problems))
+            self._ended = True
+            self.record.summary["safe_state_confirmed"] = False
+        else:
+            self.record.summary["safe_state_confirmed"] = True
+
+    def _finish(self, wall0: float, virt0):
+        outs = [s.outcome for s in self.record.steps]
+        if self._aborted:
+            outs.append(Outcome.ABORTED)
+        if self.record.summary.get("safe_state_confirmed") is False:
+            outs.append(Outcome.ERROR)
+        self.record.outcome = Outcome.combine(outs)
+        self.record.end_time = now_iso()
+        self.record.cycle_time["wall_s"] = round(
+            self.record.cycle_time.get("wall_prev_s", 0.0) + time.monotonic() - wall0, 3)
+        if self.clock is not None and virt0 is not None:
+            self.record.cycle_time["virtual_s"] = round(
+                self.record.cycle_time.get("virtual_prev_s", 0.0) + self.clock.now_s() - virt0, 3)
+        if self.run_dir is not None:
+            self.run_dir.journal("run_end", outcome=self.record.outcome.value)
+            self.run_dir.write_record(self.record)
+        if self.store is not None:
+            try:
+                self.store.save_run(self.record, self.run_dir.path if self.run_dir else "")
+            except Exception as exc:  # noqa: BLE001 - the run directory still has everything
+                self.emit("warning", f"results database write failed: {exc}")
+        self.emit("run_end", f"run {self.record.run_id}: {self.record.outcome.value}"
+                  + (f" - {self.record.failure.step}: {self.record.failure.message}"
+                     if self.record.failure else ""),
+                  outcome=self.record.outcome.value)
+
+
+def new_record(*, run_id: str, serial: str, station_id: str, sequence: str, operator: str,
+               batch_id: str | None, config_path: str, config_sha256: str) -> RunRecord:
+    from host.station.record import ConfigInfo, UnitInfo
+
+    return RunRecord(run_id=run_id, dut_id=serial, station_id=station_id, sequence=sequence,
+                     operator=operator, batch_id=batch_id, start_time=now_iso(),
+                     station_software_version=__version__, unit=UnitInfo(serial=serial),
+                     config=ConfigInfo(path=config_path, sha256=config_sha256))
+

@@ -1,0 +1,95 @@
+"""Run events: one stream to the terminal (human lines, a progress bar with poses done and ETA) and
+to a JSON-lines log (``events.jsonl`` in the run directory, one object per line, flushed at once).
+
+Event kinds (``kind``): run_start, run_end, step_start, step_end, step_retry, measurement, progress,
+safe_state, watchdog, warning, info, batch_start, batch_end.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import TextIO
+
+
+def _now_iso() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="milliseconds")
+
+
+class EventLog:
+    """Fan-out of events to a JSONL file and a terminal. Thread-safe (the watchdog emits too)."""
+
+    def __init__(self, *, terminal: TextIO | None = sys.stderr, quiet: bool = False):
+        self._lock = threading.Lock()
+        self._file = None
+        self.terminal = terminal
+        self.quiet = quiet
+        self.run_id: str | None = None
+        self._progress_t0: dict[str, tuple[float, int]] = {}
+        self._last_progress_print = 0.0
+        self._progress_open = False
+
+    def attach(self, path: Path, run_id: str) -> None:
+        """Start writing to ``path`` (append: a resumed run continues its log)."""
+        with self._lock:
+            self.detach_locked()
+            self._file = open(path, "a", encoding="utf-8")
+            self.run_id = run_id
+
+    def detach_locked(self):
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def detach(self) -> None:
+        with self._lock:
+            self.detach_locked()
+            self.run_id = None
+
+    def emit(self, kind: str, message: str = "", **data) -> None:
+        ev = {"t": _now_iso(), "mono_s": round(time.monotonic(), 4), "kind": kind,
+              "run_id": self.run_id, "message": message, **data}
+        with self._lock:
+            if self._file is not None:
+                self._file.write(json.dumps(ev, default=str) + "\n")
+                self._file.flush()
+            if kind == "progress":
+                self._print_progress(data)
+            elif message and not self.quiet and self.terminal is not None:
+                self._end_progress_line()
+                print(f"[{ev['t'][11:19]}] {message}", file=self.terminal, flush=True)
+
+    # -- terminal progress bar (throttled, one line rewritten with \r when the terminal is a tty)
+    def _print_progress(self, d):
+        if self.quiet or self.terminal is None:
+            return
+        name, done, total = d.get("task", ""), int(d.get("done", 0)), max(int(d.get("total", 1)), 1)
+        now = time.monotonic()
+        t0 = self._progress_t0.setdefault(name, (now, done))
+        if done < total and now - self._last_progress_print < 0.5:
+            return
+        self._last_progress_print = now
+        rate = (done - t0[1]) / (now - t0[0]) if now > t0[0] and done > t0[1] else 0.0
+        eta = (total - done) / rate if rate > 0 else float("nan")
+        width = 30
+        fill = int(width * done / total)
+        bar = "#" * fill + "-" * (width - fill)
+        extra = d.get("detail", "")
+        eta_s = f"ETA {eta:5.0f} s" if eta == eta else "ETA   --- s"
+        line = f"  {name} [{bar}] {done}/{total} {eta_s} {extra}"
+        tty = getattr(self.terminal, "isatty", lambda: False)()
+        if tty:
+            print("\r" + line.ljust(100), end="", file=self.terminal, flush=True)
+            self._progress_open = done < total
+            if not self._progress_open:
+                print(file=self.terminal, flush=True)
+        elif done == total or done % max(total // 10, 1) == 0:
+            print(line, file=self.terminal, flush=True)
+
+    def _end_progress_line(self):
+        if self._progress_open:
+            print(file=self.terminal, flush=True)
+            self._progress_open = False

@@ -1,0 +1,303 @@
+"""The station's safe state and the watchdog that enforces it.
+
+Safe state = every heater output off and both table axes stopped, confirmed by readback.
+:class:`SafetyController` drives it
+
+* on demand (``safe_state(reason)``): at start-up before anything else, after a failing step, on
+  every exit path of a run (normal end, exception, Ctrl-C incl. a second one, SIGTERM);
+* from its watchdog thread, without the sequence's help, when
+  - the heaters have been on longer than ``max_heater_on_time_s`` (wall clock),
+  - the sequence has not sent a heartbeat for ``heartbeat_timeout_s`` while heaters are on
+    (a hung driver call), or
+  - the current step's deadline (its ``timeout_s``) has passed.
+  The watchdog uses *backup* driver instances (second connections opened for this purpose) when
+  the station provides them, because the primary instance may be stuck inside the hung call; then
+  it interrupts the main thread (SIGUSR1 -> :class:`WatchdogTrip` raised there), which also breaks
+  a blocking socket read.
+
+Every driver action of the safe state runs with a timeout in a helper thread, so a hung driver
+cannot stop the other actions (each problem is reported, not raised).
+"""
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from typing import Callable
+
+from host.errors import SafetyError
+
+
+class WatchdogTrip(SafetyError):
+    """Raised in the main thread when the watchdog forced the safe state (reason in the message)."""
+
+
+class StepTimeout(WatchdogTrip):
+    """A step ran past its ``timeout_s``."""
+
+
+def _call_with_timeout(fn: Callable, timeout_s: float):
+    """Run ``fn()`` in a daemon thread; returns (ok, result_or_exception). A call that does not
+    return in time is abandoned (reported as a TimeoutError)."""
+    box: dict = {}
+
+    def target():
+        try:
+            box["result"] = fn()
+        except BaseException as exc:  # noqa: BLE001 - reported to the caller
+            box["error"] = exc
+
+    t = threading.Thread(target=target, daemon=True, name="safe-state-action")
+    t.start()
+    t.join(timeout_s)
+    if t.is_alive():
+        return False, TimeoutError(f"no return within {timeout_s:g} s")
+    if "error" in box:
+        return False, box["error"]
+    return True, box.get("result")
+
+
+class SafetyController:
+    """Owns the safe state of one station (table + heater supplies).
+
+    ``table`` and ``supplies`` are opened drivers (``drivers.interfaces``); ``backup`` is an
+    optional callable returning ``(table, supplies)`` opened on separate connections, used by the
+    watchdog first. ``emit(kind, message, **data)`` is the event sink.
+    """
+
+    def __init__(self, table, supplies: dict, *, emit: Callable = None,
+                 max_heater_on_time_s: float = 4 * 3600.0, heartbeat_timeout_s: float = 120.0,
+                 period_s: float = 0.5, action_timeout_s: float = 10.0,
+                 backup: Callable[[], tuple] | None = None):
+        self.table = table
+        self.supplies = dict(supplies)
+        self.emit = emit or (lambda kind, message="", **d: None)
+        self.max_heater_on_time_s = max_heater_on_time_s
+        self.heartbeat_timeout_s = heartbeat_timeout_s
+        self.period_s = period_s
+        self.action_timeout_s = action_timeout_s
+        self._backup_factory = backup
+        self._backup = None
+        self._lock = threading.RLock()
+        self._heaters_on_since: float | None = None
+        self._last_heartbeat = time.monotonic()
+        self._deadline: tuple[str, float, float] | None = None   # (step, timeout_s, t_end)
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.trip_reason: str | None = None
+        self.trip_exc: type[WatchdogTrip] = WatchdogTrip
+        self._main_ident = threading.main_thread().ident
+        self.interrupt_main = True
+        self.history: list[dict] = []   # every safe-state action: reason, problems, time
+
+    # ----------------------------------------------------------------------------- sequence API
+    def heaters_on(self) -> None:
+        """Call right before switching any heater output on (starts the on-time clock)."""
+        with self._lock:
+            if self._heaters_on_since is None:
+                self._heaters_on_since = time.monotonic()
+            self._last_heartbeat = time.monotonic()
+
+    @property
+    def heaters_are_on(self) -> bool:
+        return self._heaters_on_since is not None
+
+    def heater_on_time_s(self) -> float:
+        t0 = self._heaters_on_since
+        return 0.0 if t0 is None else time.monotonic() - t0
+
+    def heartbeat(self) -> None:
+        self._last_heartbeat = time.monotonic()
+
+    def set_deadline(self, step: str, timeout_s: float | None) -> None:
+        with self._lock:
+            self._deadline = None if timeout_s is None else (step, timeout_s, time.monotonic() + timeout_s)
+            self._last_heartbeat = time.monotonic()
+
+    def clear_deadline(self) -> None:
+        with self._lock:
+            self._deadline = None
+
+    # ----------------------------------------------------------------------------- safe state
+    def safe_state(self, reason: str, *, use_backup: bool = False) -> list[str]:
+        """Switch every heater output off, stop the table, confirm both. Returns the problems met
+        (empty list: confirmed safe). Never raises for a driver problem."""
+        with self._lock:
+            problems = self._drive_safe(self._backup_drivers() if use_backup else None)
+            if problems and not use_backup and self._backup_factory is not None:
+                # the primary connection failed: try the independent one before giving up
+                more = self._drive_safe(self._backup_drivers())
+                problems = [f"primary: {p}" for p in problems] + [f"backup: {p}" for p in more]
+                if not more:
+                    problems = []
+            if not problems:
+                self._heaters_on_since = None
+            self.history.append({"reason": reason, "problems": problems, "t": time.monotonic()})
+            self.emit("safe_state", f"safe state ({reason}): "
+                      + ("heaters off, table stopped" if not problems else "; ".join(problems)),
+                      reason=reason, problems=problems, confirmed=not problems)
+            return problems
+
+    def _backup_drivers(self):
+        if self._backup is None and self._backup_factory is not None:
+            ok, res = _call_with_timeout(self._backup_factory, self.action_timeout_s)
+            if ok:
+                self._backup = res
+            else:
+                self.emit("warning", f"backup safety connection failed: {res}")
+        return self._backup
+
+    def _drive_safe(self, drivers) -> list[str]:
+        table, supplies = drivers if drivers is not None else (self.table, self.supplies)
+        problems: list[str] = []
+        for name, sup in supplies.items():
+            if sup is None:
+                continue
+            ok, res = _call_with_timeout(sup.safe_state, self.action_timeout_s)
+            if not ok:
+                problems.append(f"{name}: all-off failed: {res}")
+            elif res:
+                problems.extend(res)
+        if table is not None:
+            ok, res = _call_with_timeout(table.safe_state, self.action_timeout_s)
+            if not ok:
+                problems.append(f"table: stop failed: {res}")
+            elif res:
+                problems.extend(res)
+        if not problems:
+            problems = self._confirm(table, supplies)
+        return problems
+
+    def _confirm(self, table, supplies) -> list[str]:
+        problems = []
+        for name, sup in supplies.items():
+            for ch in sup.channels:
+                ok, res = _call_with_timeout(lambda s=sup, c=ch: s.read(c), self.action_timeout_s)
+                if not ok:
+                    problems.append(f"{name} ch{ch}: cannot confirm output off: {res}")
+                elif res.output_on:
+                    problems.append(f"{name} ch{ch}: output still on")
+        if table is not None:
+            ok, res = _call_with_timeout(table.status, self.action_timeout_s)
+            if not ok:
+                problems.append(f"table: cannot confirm stopped: {res}")
+            elif res.moving:
+                problems.append("table: axes still moving after stop")
+        return problems
+
+    # ----------------------------------------------------------------------------- watchdog
+    def start(self) -> "SafetyController":
+        if self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._watch, daemon=True, name="safety-watchdog")
+            self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+            self._thread = None
+
+    def close_backup(self) -> None:
+        if self._backup is not None:
+            table, supplies = self._backup
+            for d in [table, *supplies.values()]:
+                if d is not None:
+                    _call_with_timeout(d.close, self.action_timeout_s)
+            self._backup = None
+
+    def _watch(self) -> None:
+        while not self._stop.wait(self.period_s):
+            reason, exc = self._check()
+            if reason is None:
+                continue
+            self.trip_reason, self.trip_exc = reason, exc
+            self.emit("watchdog", f"WATCHDOG: {reason}", reason=reason)
+            self.safe_state(f"watchdog: {reason}", use_backup=self._backup_factory is not None)
+            with self._lock:
+                self._deadline = None
+            if self.interrupt_main and self._main_ident is not None:
+                try:
+                    signal.pthread_kill(self._main_ident, signal.SIGUSR1)
+                except (OSError, ValueError):
+                    pass
+
+    def _check(self):
+        now = time.monotonic()
+        with self._lock:
+            dl = self._deadline
+            on_since = self._heaters_on_since
+            hb = self._last_heartbeat
+        if dl is not None and now > dl[2]:
+            return f"step {dl[0]!r} exceeded its timeout of {dl[1]:g} s", StepTimeout
+        if on_since is not None and now - on_since > self.max_heater_on_time_s:
+            return (f"heaters on for {now - on_since:.0f} s, over the maximum on-time of "
+                    f"{self.max_heater_on_time_s:g} s"), WatchdogTrip
+        if on_since is not None and now - hb > self.heartbeat_timeout_s:
+            return (f"no heartbeat from the sequence for {now - hb:.0f} s with heaters on "
+                    f"(hung driver call?)"), WatchdogTrip
+        return None, None
+
+    def raise_trip(self) -> None:
+        """The SIGUSR1 handler body: raise the trip in the main thread."""
+        reason = self.trip_reason
+        if reason is not None:
+            self.trip_reason = None
+            raise self.trip_exc(reason)
+
+
+def install_signal_handlers(safety: SafetyController | None, emit: Callable):
+    """Install the run's handlers: SIGTERM -> :class:`Terminated`, SIGUSR1 -> watchdog trip.
+    Returns a function restoring the previous handlers. Main thread only."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    prev = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGUSR1)}
+
+    def on_term(signum, frame):
+        emit("info", "SIGTERM received: aborting, driving the safe state")
+        raise Terminated("SIGTERM")
+
+    def on_usr1(signum, frame):
+        if safety is not None:
+            safety.raise_trip()
+
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGUSR1, on_usr1)
+
+    def restore():
+        for s, h in prev.items():
+            signal.signal(s, h)
+    return restore
+
+
+class Terminated(BaseException):
+    """SIGTERM: handled like Ctrl-C (the run is ABORTED after the safe state)."""
+
+
+class deferred_interrupts:
+    """Context manager for teardown/safe-state code: Ctrl-C and SIGTERM received inside are logged
+    and remembered, not raised, so a second Ctrl-C cannot skip the safe state."""
+
+    def __init__(self, emit: Callable):
+        self.emit = emit
+        self.received: list[str] = []
+        self._prev = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._prev[s] = signal.getsignal(s)
+                signal.signal(s, self._handler)
+        return self
+
+    def _handler(self, signum, frame):
+        name = signal.Signals(signum).name
+        self.received.append(name)
+        self.emit("warning", f"{name} received while driving the safe state: finishing it first")
+
+    def __exit__(self, *exc):
+        for s, h in self._prev.items():
+            signal.signal(s, h)
+        return False
+

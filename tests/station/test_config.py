@@ -1,0 +1,82 @@
+"""Station config validation: every kind of mistake gets a clear error naming file, key path,
+value; the CLI exits 2 without a traceback."""
+import subprocess
+import sys
+
+import pytest
+
+from host.errors import ConfigError
+from host.station.config import load_config, parse_config
+
+BASE = open("station_config/sim.yaml").read()
+
+
+@pytest.mark.parametrize("path", ["station_config/sim.yaml",
+                                  "station_config/bench_rtu_scpi_socketcan.yaml"])
+def test_shipped_configs_load(path):
+    c = load_config(path, check_drivers=False).config
+    plan = c.pose_plan
+    assert len(plan.omega_x.values()) * len(plan.omega_z.values()) == 684
+    assert [t.target for t in c.targets] == [1, 2, 3]
+
+
+CASES = {
+    "duplicate": (BASE.replace("  window_s: 60\n", "  window_s: 60\n  window_s: 70\n"),
+                  ["x.yaml:", "duplicate key 'window_s'", "first defined on line"]),
+    "unknown": (BASE.replace("  window_s: 60\n", "  window_s: 60\n  windw: 3\n"),
+                ["x.yaml:", "thermal.windw", "unknown key", "3"]),
+    "type": (BASE.replace("  window_s: 60\n", "  window_s: sixty\n"),
+             ["thermal.window_s", "'sixty'", "valid number"]),
+    "range": (BASE.replace("ovp_v: 13.0, ocp_a: 1.8}\n  - {target: 2",
+                           "ovp_v: 13.0, ocp_a: -1}\n  - {target: 2"),
+              ["targets[0].ocp_a", "-1", "greater than 0"]),
+    "cross": (BASE.replace("ovp_v: 13.0, ocp_a: 1.8}\n  - {target: 2",
+                           "ovp_v: 11.0, ocp_a: 1.8}\n  - {target: 2"),
+              ["targets[0]", "ovp_v (11.0) must be >= voltage_v (12.0)"]),
+    "missing": (BASE.replace("  station_id: SIM-STATION-01\n", ""),
+                ["station.station_id", "required key is missing"]),
+    "yaml": (BASE + "\n  : [\n", ["x.yaml:", "not valid YAML"]),
+    "limit": (BASE.replace("fit_mre_px: {units: px, high: 0.30, marginal_high: 0.20}",
+                           "fit_mre_px: {units: px, high: 0.30, marginal_high: 0.40}"),
+              ["limits.fit_mre_px", "marginal_high must be <= high"]),
+    "supply": (BASE.replace("{target: 3, supply: supply1", "{target: 3, supply: supply9"),
+               ["supply 'supply9' is not one of"]),
+    "enum": (BASE.replace("  method: default\n", "  method: magic\n"),
+             ["detection.method", "'magic'"]),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(CASES))
+def test_config_errors_name_file_key_value(kind):
+    text, needles = CASES[kind]
+    with pytest.raises(ConfigError) as ei:
+        parse_config(text, "station_config/x.yaml", check_drivers=False)
+    msg = str(ei.value)
+    for n in needles:
+        assert n in msg, (n, msg)
+
+
+def test_error_gives_line_of_the_key():
+    text = BASE.replace("  window_s: 60\n", "  window_s: -5\n")
+    line = next(i for i, l in enumerate(text.splitlines(), 1) if "window_s: -5" in l)
+    with pytest.raises(ConfigError) as ei:
+        parse_config(text, "c.yaml", check_drivers=False)
+    assert f"c.yaml:{line}" in str(ei.value)
+
+
+@pytest.mark.parametrize("kind", ["duplicate", "unknown", "type", "range", "yaml"])
+def test_cli_exits_2_on_bad_config(tmp_path, kind):
+    p = tmp_path / "bad.yaml"
+    p.write_text(CASES[kind][0])
+    r = subprocess.run([sys.executable, "-m", "host.cli", "run", "--config", str(p),
+                        "--sequence", "calibrate", "--serial", "SN1", "--operator", "me"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr and str(p) in r.stderr
+
+
+def test_missing_config_file_exits_2(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "host.cli", "run", "--config",
+                        str(tmp_path / "nope.yaml"), "--sequence", "calibrate", "--serial", "S",
+                        "--operator", "me"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "config file not found" in r.stderr
