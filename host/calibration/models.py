@@ -29,7 +29,7 @@ SENSOR_HEIGHT = 288
 PITCH_UM = 17.0
 FOCAL_MM = 2.3
 
-_LUT_SIZE = 8193
+_LUT_SIZE = 2049
 _NEWTON_MAX = 8
 
 
@@ -58,8 +58,7 @@ def _solve_rho(poly_full, lut, theta, clamp=False):
     theta = np.asarray(theta, float)
     ok = (theta >= 0) & (theta <= th_t[-1])
     rho = np.interp(theta, th_t, rho_t)
-    if clamp and not ok.all():
-        rho_fixed = rho.copy()
+    rho_end = rho.copy()
     c, s = np.cos(theta), np.sin(theta)
     dpoly = np.arange(1, len(poly_full)) * poly_full[1:]
     for _ in range(_NEWTON_MAX):  # Newton on F(rho) = rho cos(theta) - P(rho) sin(theta)
@@ -71,7 +70,7 @@ def _solve_rho(poly_full, lut, theta, clamp=False):
         if not np.any(np.abs(step[ok]) > 1e-13 * (1.0 + np.abs(rho[ok]))):
             break
     if clamp:
-        return np.where(ok, rho, rho_fixed), ok
+        return np.where(ok, rho, rho_end), ok
     return np.where(ok, rho, np.nan), ok
 
 

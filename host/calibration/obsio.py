@@ -1,0 +1,354 @@
+"""Calibration file formats: OBS.csv, GUESS.json, RESULT.json, OCamCalib ``calib_results.txt``,
+and the ``x,y,z`` / ``u,v`` CSVs of ``irhs project``/``unproject``.
+
+``parse_*`` take the file's text and the path (for messages) and do no I/O; ``read_*`` and
+:func:`load_model` are thin wrappers that read a path. Every problem raises
+:class:`host.errors.InputError` naming the file, line, field and value.
+
+OBS.csv: header ``pose,omega_x_deg,omega_z_deg,target,u,v`` (any column order); ``pose`` is the
+0-based pose index, ``target`` 1-based, angles as Eq. 4, pixels as docs/CONVENTIONS.md.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from host.calibration.models import OCamModel, ScaramuzzaModel
+from host.calibration.simulation import CalibrationGuess, Extrinsics, Observations
+from host.errors import InputError
+
+OBS_COLUMNS = ("pose", "omega_x_deg", "omega_z_deg", "target", "u", "v")
+GUESS_KEYS = ("targets", "camera_xyz", "alpha_deg", "beta_deg", "phi_deg", "u0", "v0", "f_mm",
+              "pitch_um", "width", "height")
+
+
+# --------------------------------------------------------------------------- generic numeric CSV
+def parse_numeric_csv(text: str, path, columns, int_columns=()) -> tuple[dict, list]:
+    """Parse a CSV whose header must hold exactly ``columns`` (any order) and whose values are
+    finite numbers. Returns ({column: np.ndarray}, [file line number of each row])."""
+    rows = list(csv.reader(io.StringIO(text)))
+    lines = [i + 1 for i, r in enumerate(rows) if any(c.strip() for c in r)]
+    rows = [r for r in rows if any(c.strip() for c in r)]
+    if not rows:
+        raise InputError("empty file: expected a header " + ",".join(columns), path=path, line=1)
+    header = [h.strip() for h in rows[0]]
+    missing = [c for c in columns if c not in header]
+    extra = [h for h in header if h not in columns]
+    if missing:
+        raise InputError(f"missing column(s) {', '.join(missing)}; expected header "
+                         + ",".join(columns), path=path, line=lines[0], field=missing[0])
+    if extra:
+        raise InputError("unexpected column(s) " + ", ".join(repr(e) for e in extra)
+                         + "; expected header " + ",".join(columns), path=path, line=lines[0],
+                         field=extra[0])
+    dup = [h for h in header if header.count(h) > 1]
+    if dup:
+        raise InputError("duplicate column", path=path, line=lines[0], field=dup[0])
+    idx = {c: header.index(c) for c in columns}
+    out = {c: [] for c in columns}
+    for r, ln in zip(rows[1:], lines[1:]):
+        if len(r) != len(header):
+            raise InputError(f"expected {len(header)} fields, found {len(r)}", path=path, line=ln)
+        for c in columns:
+            raw = r[idx[c]].strip()
+            try:
+                val = float(raw)
+            except ValueError:
+                raise InputError("not a number", path=path, line=ln, field=c, value=raw) from None
+            if not math.isfinite(val):
+                raise InputError("not a finite number", path=path, line=ln, field=c, value=raw)
+            if c in int_columns:
+                if val != int(val):
+                    raise InputError("not an integer", path=path, line=ln, field=c, value=raw)
+                val = int(val)
+            out[c].append(val)
+    if len(rows) < 2:
+        raise InputError("no data rows", path=path, line=lines[0])
+    arrays = {c: np.asarray(v, int if c in int_columns else float) for c, v in out.items()}
+    return arrays, lines[1:]
+
+
+def format_numeric_csv(columns, data) -> str:
+    """CSV text with ``columns`` from an (n, len(columns)) array (full float precision)."""
+    buf = io.StringIO()
+    buf.write(",".join(columns) + "\n")
+    for row in np.asarray(data, float):
+        buf.write(",".join(_num(v) for v in row) + "\n")
+    return buf.getvalue()
+
+
+def _num(v) -> str:
+    v = float(v)
+    return "nan" if math.isnan(v) else repr(v)
+
+
+# --------------------------------------------------------------------------- OBS.csv
+def parse_obs_csv(text: str, path="OBS.csv", n_targets: int | None = None) -> Observations:
+    """OBS.csv text -> Observations (targets 0-based inside). Rejects NaN/non-numeric values,
+    missing/extra columns, target ids < 1 (or > ``n_targets``), negative poses, duplicate
+    (pose, target) rows and a pose listed with two different angle pairs."""
+    a, lines = parse_numeric_csv(text, path, OBS_COLUMNS, int_columns=("pose", "target"))
+    seen, pose_angles = {}, {}
+    for i, ln in enumerate(lines):
+        p, t = int(a["pose"][i]), int(a["target"][i])
+        if p < 0:
+            raise InputError("pose index must be >= 0", path=path, line=ln, field="pose", value=p)
+        if t < 1 or (n_targets is not None and t > n_targets):
+            known = f"1..{n_targets}" if n_targets is not None else ">= 1"
+            raise InputError(f"unknown target id (targets are {known})", path=path, line=ln,
+                             field="target", value=t)
+        if (p, t) in seen:
+            raise InputError(f"duplicate (pose, target) row (first on line {seen[(p, t)]})",
+                             path=path, line=ln, field="target", value=f"{p},{t}")
+        seen[(p, t)] = ln
+        ang = (a["omega_x_deg"][i], a["omega_z_deg"][i])
+        if p in pose_angles and pose_angles[p][0] != ang:
+            raise InputError(f"pose {p} has other angles on line {pose_angles[p][1]}", path=path,
+                             line=ln, field="omega_x_deg", value=f"{ang[0]},{ang[1]}")
+        pose_angles.setdefault(p, (ang, ln))
+    return Observations(a["pose"], a["omega_x_deg"], a["omega_z_deg"], a["target"] - 1,
+                        np.stack([a["u"], a["v"]], -1))
+
+
+def format_obs_csv(obs: Observations) -> str:
+    buf = io.StringIO()
+    buf.write(",".join(OBS_COLUMNS) + "\n")
+    for p, wx, wz, t, (u, v) in zip(obs.pose, obs.omega_x_deg, obs.omega_z_deg, obs.target_idx0,
+                                    obs.uv):
+        buf.write(f"{int(p)},{_num(wx)},{_num(wz)},{int(t) + 1},{_num(u)},{_num(v)}\n")
+    return buf.getvalue()
+
+
+def read_obs_csv(path, n_targets: int | None = None) -> Observations:
+    return parse_obs_csv(_read_text(path), str(path), n_targets)
+
+
+# --------------------------------------------------------------------------- GUESS.json
+def _json(text, path):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"not valid JSON: {exc.msg}", path=path, line=exc.lineno) from exc
+
+
+def _number(v, path, fieldname):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+        raise InputError("must be a finite number", path=path, field=fieldname, value=v)
+    return float(v)
+
+
+def _vector(v, n, path, fieldname):
+    if not isinstance(v, list) or len(v) != n:
+        raise InputError(f"must be a list of {n} numbers", path=path, field=fieldname, value=v)
+    return np.array([_number(x, path, f"{fieldname}[{i}]") for i, x in enumerate(v)])
+
+
+def parse_guess_json(text: str, path="GUESS.json") -> CalibrationGuess:
+    """GUESS.json -> CalibrationGuess; every key optional (defaults: Table 2's guesses)."""
+    d = _json(text, path)
+    if not isinstance(d, dict):
+        raise InputError("must be a JSON object", path=path)
+    unknown = [k for k in d if k not in GUESS_KEYS]
+    if unknown:
+        raise InputError("unknown key; known keys: " + ", ".join(GUESS_KEYS), path=path,
+                         field=unknown[0])
+    kw = {}
+    if "targets" in d:
+        t = d["targets"]
+        if not isinstance(t, list) or not t:
+            raise InputError("must be a non-empty list of [x, y, z]", path=path, field="targets",
+                             value=t)
+        kw["targets"] = np.stack([_vector(x, 3, path, f"targets[{i}]") for i, x in enumerate(t)])
+    if "camera_xyz" in d:
+        kw["camera_xyz"] = _vector(d["camera_xyz"], 3, path, "camera_xyz")
+    for k in ("alpha_deg", "beta_deg", "phi_deg", "u0", "v0", "f_mm", "pitch_um"):
+        if k in d:
+            kw[k] = _number(d[k], path, k)
+    for k in ("f_mm", "pitch_um"):
+        if k in kw and kw[k] <= 0:
+            raise InputError("must be > 0", path=path, field=k, value=kw[k])
+    for k in ("width", "height"):
+        if k in d:
+            v = d[k]
+            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+                raise InputError("must be a positive integer", path=path, field=k, value=v)
+            kw[k] = v
+    return CalibrationGuess(**kw)
+
+
+def read_guess_json(path) -> CalibrationGuess:
+    return parse_guess_json(_read_text(path), str(path))
+
+
+# --------------------------------------------------------------------------- RESULT.json
+def _intrinsic_names(order):
+    return ["u0", "v0", "k", "s", "a0"] + [f"a{i}" for i in range(2, order + 1)]
+
+
+def result_to_dict(result) -> dict:
+    """The RESULT.json document of a CalibrationResult (host.calibration.estimator)."""
+    m, ex = result.intrinsics, result.extrinsics
+    intr = dict(zip(_intrinsic_names(m.order), (float(v) for v in m.params)))
+    intr.update(width=int(m.width), height=int(m.height))
+    std = {k: (np.asarray(v).tolist() if isinstance(v, np.ndarray) else float(v))
+           for k, v in result.std.items()}
+    pre_i, pre_e = result.preliminary_intrinsics, result.preliminary_extrinsics
+    doc = {
+        "intrinsics": intr,
+        "extrinsics": _extrinsics_dict(ex),
+        "std": std,
+        "mre_px": float(result.mre_px),
+        "n_points": int(result.n_points),
+        "iterations": int(result.iterations),
+        "cost_history": [float(c) for c in result.cost_history],
+        "cost_history_step1": [float(c) for c in result.cost_history_step1],
+        "cost_history_step3": [float(c) for c in result.cost_history_step3],
+        "converged": bool(result.converged),
+        "message": result.message,
+        "preliminary": {"u0": pre_i.u0, "v0": pre_i.v0, "f_px": pre_i.f_px,
+                        "extrinsics": _extrinsics_dict(pre_e)},
+        "outliers": [{"row": o.row, "pose": o.pose, "target": o.target,
+                      "residual_px": o.residual_px} for o in result.outliers],
+    }
+    if result.order_selection is not None:
+        s = result.order_selection
+        doc["order_selection"] = {"orders": s.orders, "cv_rms_px": s.cv_rms_px, "chosen": s.chosen}
+    return doc
+
+
+def _extrinsics_dict(ex: Extrinsics) -> dict:
+    return {"alpha_deg": float(ex.alpha_deg), "beta_deg": float(ex.beta_deg),
+            "phi_deg": float(ex.phi_deg), "camera_xyz": [float(v) for v in ex.camera_xyz],
+            "targets": np.asarray(ex.targets, float).tolist(), "offset_form": ex.offset_form}
+
+
+def format_result_json(result) -> str:
+    return json.dumps(result_to_dict(result), indent=2) + "\n"
+
+
+def parse_result_json(text: str, path="RESULT.json") -> tuple[ScaramuzzaModel, Extrinsics | None]:
+    """RESULT.json -> (intrinsics model, extrinsics or None when the block is absent)."""
+    d = _json(text, path)
+    if not isinstance(d, dict) or "intrinsics" not in d:
+        raise InputError("not a RESULT.json: no 'intrinsics' object", path=path, field="intrinsics")
+    i = d["intrinsics"]
+    if not isinstance(i, dict):
+        raise InputError("must be an object", path=path, field="intrinsics")
+    for k in ("u0", "v0", "k", "s", "a0", "width", "height"):
+        if k not in i:
+            raise InputError("missing key", path=path, field=f"intrinsics.{k}")
+    order = 2
+    while f"a{order + 1}" in i:
+        order += 1
+    names = _intrinsic_names(order)
+    vals = [_number(i.get(n), path, f"intrinsics.{n}") for n in names]
+    w, h = i["width"], i["height"]
+    for k, v in (("width", w), ("height", h)):
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            raise InputError("must be a positive integer", path=path, field=f"intrinsics.{k}", value=v)
+    if vals[2] == 0:
+        raise InputError("must be non-zero", path=path, field="intrinsics.k", value=vals[2])
+    model = ScaramuzzaModel(vals[0], vals[1], vals[2], vals[3], tuple(vals[4:]), w, h)
+    ex = None
+    e = d.get("extrinsics")
+    if isinstance(e, dict):
+        ex = Extrinsics(np.stack([_vector(t, 3, path, "extrinsics.targets") for t in e["targets"]]),
+                        _vector(e["camera_xyz"], 3, path, "extrinsics.camera_xyz"),
+                        _number(e["alpha_deg"], path, "extrinsics.alpha_deg"),
+                        _number(e["beta_deg"], path, "extrinsics.beta_deg"),
+                        _number(e["phi_deg"], path, "extrinsics.phi_deg"),
+                        e.get("offset_form", "printed"))
+    return model, ex
+
+
+# --------------------------------------------------------------------------- OCamCalib calib_results.txt
+_OCAM_HEADERS = (
+    "#polynomial coefficients for the DIRECT mapping function (ocam_model.ss in MATLAB). "
+    "These are used by cam2world",
+    "#polynomial coefficients for the inverse mapping function (ocam_model.invpol in MATLAB). "
+    "These are used by world2cam",
+    '#center: "row" and "column", starting from 0 (C convention)',
+    '#affine parameters "c", "d", "e"',
+    '#image size: "height" and "width"',
+)
+
+
+def parse_ocam_txt(text: str, path="calib_results.txt") -> OCamModel:
+    """OCamCalib's export_data format -> OCamModel (see data/ocamcalib/SOURCES.md)."""
+    data = []
+    for ln, line in enumerate(text.splitlines(), 1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        try:
+            data.append((ln, [float(x) for x in s.split()]))
+        except ValueError:
+            raise InputError("not a number in a calib_results.txt data line", path=path, line=ln,
+                             value=s) from None
+    if len(data) < 5:
+        raise InputError(f"expected 5 data lines (ss, invpol, centre, affine, size), found "
+                         f"{len(data)}", path=path)
+    names = ("ss", "invpol", "center", "affine", "image size")
+    for (ln, vals), name in zip(data, names):
+        if not all(math.isfinite(v) for v in vals):
+            raise InputError("not a finite number", path=path, line=ln, field=name)
+    for (ln, vals), name in zip(data[:2], names):
+        if not vals or vals[0] != int(vals[0]) or int(vals[0]) != len(vals) - 1 or vals[0] < 1:
+            raise InputError("the count must equal the number of coefficients that follow",
+                             path=path, line=ln, field=name, value=vals[0] if vals else None)
+    for (ln, vals), name, n in zip(data[2:5], names[2:], (2, 3, 2)):
+        if len(vals) != n:
+            raise InputError(f"expected {n} numbers", path=path, line=ln, field=name,
+                             value=len(vals))
+    ss, invpol = tuple(data[0][1][1:]), tuple(data[1][1][1:])
+    (xc, yc), (c, d, e), (h, w) = data[2][1], data[3][1], data[4][1]
+    if ss[0] >= 0:
+        raise InputError("ss0 must be < 0 (the OCamCalib camera looks along -z)", path=path,
+                         line=data[0][0], field="ss0", value=ss[0])
+    if h <= 0 or w <= 0 or h != int(h) or w != int(w):
+        raise InputError("height and width must be positive integers", path=path,
+                         line=data[4][0], field="image size", value=f"{h} {w}")
+    if c - d * e == 0:
+        raise InputError("singular affine (c - d e = 0)", path=path, line=data[3][0],
+                         field="affine", value=f"{c} {d} {e}")
+    return OCamModel(xc, yc, c, d, e, ss, int(w), int(h), invpol)
+
+
+def format_ocam_txt(model: OCamModel) -> str:
+    """OCamModel -> calib_results.txt text (full precision; OCamCalib's loaders read %lf)."""
+    def nums(vs):
+        return " ".join(repr(float(v)) for v in vs)
+    blocks = [f"{len(model.ss)} {nums(model.ss)} ", f"{len(model.invpol)} {nums(model.invpol)} ",
+              f"{nums((model.xc, model.yc))}", f"{nums((model.c, model.d, model.e))}",
+              f"{model.height} {model.width}"]
+    out = []
+    for head, block in zip(_OCAM_HEADERS, blocks):
+        out += [head, "", block, ""]
+    return "\n".join(out) + "\n"
+
+
+# --------------------------------------------------------------------------- models from files
+def parse_model(text: str, path) -> ScaramuzzaModel | OCamModel:
+    """A RESULT.json (-> ScaramuzzaModel, our camera frame) or an OCamCalib calib_results.txt
+    (-> OCamModel, OCamCalib's frame), told apart by content."""
+    if text.lstrip().startswith("{"):
+        return parse_result_json(text, path)[0]
+    return parse_ocam_txt(text, path)
+
+
+def load_model(path) -> ScaramuzzaModel | OCamModel:
+    return parse_model(_read_text(path), str(path))
+
+
+def _read_text(path) -> str:
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError("no such file", path=str(path)) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read: {exc}", path=str(path)) from exc
