@@ -98,7 +98,7 @@ class ModbusLinkSettings(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     transport: Literal["tcp", "rtu"] = "tcp"
     host: str = "127.0.0.1"
-    port: int = Field(502, ge=1, le=65535)
+    port: int = Field(502, ge=0, le=65535)
     serial_url: str | None = None
     baudrate: int = Field(115200, gt=0)
     parity: Literal["N", "E", "O"] = "N"
@@ -148,6 +148,9 @@ class ModbusLink:
                     self._client = self._make_client()
                 except (TypeError, ValueError) as exc:
                     raise DriverConfigError(f"bad Modbus settings: {exc}", device=self.device) from exc
+            if self.settings.transport == "tcp" and self.settings.port == 0:
+                raise DriverConfigError("TCP port 0 is a placeholder (the simulator launcher fills "
+                                        "in the real port); set the device's port", device=self.device)
             if not self._client.connect():
                 self._client.close()
                 self._client = None

@@ -11,8 +11,15 @@ from drivers.errors import DriverConfigError
 
 # role -> driver name -> (module, class)
 BACKENDS: dict[str, dict[str, tuple[str, str]]] = {
-    "table": {},
-    "heater": {},
+    "table": {
+        "modbus_tcp": ("drivers.table_modbus", "ModbusTable"),
+        "modbus_rtu": ("drivers.table_modbus", "ModbusRtuTable"),
+        "ascii": ("drivers.table_ascii", "AsciiTable"),
+    },
+    "heater": {
+        "scpi": ("drivers.heater_scpi", "ScpiSupply"),
+        "rd60xx": ("drivers.heater_rd60xx", "Rd60xxSupply"),
+    },
     "sensor": {},
 }
 
@@ -30,6 +37,22 @@ def driver_class(role: str, name: str):
     return getattr(module, class_name)
 
 
+def settings_model(role: str, name: str):
+    """The pydantic settings model of a driver (its class attribute ``Settings``)."""
+    return driver_class(role, name).Settings
+
+
 def create(role: str, name: str, settings):
-    """Construct (not open) the driver ``name`` for ``role`` from its validated settings."""
-    return driver_class(role, name)(settings)
+    """Construct (not open) the driver ``name`` for ``role`` from its settings (a settings model
+    instance, or a plain dict validated against the driver's ``Settings``)."""
+    cls = driver_class(role, name)
+    if isinstance(settings, dict) and hasattr(cls, "Settings"):
+        from pydantic import ValidationError
+
+        try:
+            settings = cls.Settings.model_validate(settings)
+        except ValidationError as exc:
+            first = exc.errors()[0]
+            loc = ".".join(str(p) for p in first["loc"]) or "settings"
+            raise DriverConfigError(f"{role} driver {name!r}: settings.{loc}: {first['msg']}") from None
+    return cls(settings)

@@ -1,0 +1,94 @@
+"""What every heater-supply driver shares: 1-based channel checks, setpoint limits, the
+protection-before-output rule, and the trip check after switching on.
+
+A protocol driver implements ``_set_protection``, ``_set_output``, ``_switch(channel, on)``,
+``_read(channel) -> ChannelReading``, ``_clear_trip`` and ``_open``/``_close``.
+"""
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from drivers.errors import DriverConfigError, DriverStateError, HardwareFault
+from drivers.interfaces import ChannelReading, HeaterSupply
+
+
+class SupplyLimitSettings(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    name: str = "supply"
+    #: the supply's rating: setpoints above are refused before anything is sent
+    voltage_max_v: float = Field(32.0, gt=0)
+    current_max_a: float = Field(5.0, gt=0)
+
+
+class HeaterBase(HeaterSupply):
+    def __init__(self, settings):
+        super().__init__()
+        self.settings = settings
+        self.name = settings.name
+        self._protected: set[int] = set()
+
+    def _check_channel(self, channel: int) -> None:
+        if channel not in self.channels:
+            raise DriverConfigError(f"no channel {channel!r} (channels are {list(self.channels)}, 1-based)",
+                                    device=self.name)
+
+    def _check_range(self, what: str, value: float, limit: float) -> None:
+        if not 0 <= value <= limit:
+            raise DriverConfigError(f"{what}={value} outside [0, {limit}]", device=self.name)
+
+    # -- role API --------------------------------------------------------------------------------
+    def set_protection(self, channel: int, ovp_v: float, ocp_a: float) -> None:
+        self._require_open()
+        self._check_channel(channel)
+        self._check_range("ovp_v", ovp_v, self.settings.voltage_max_v * 1.1)
+        self._check_range("ocp_a", ocp_a, self.settings.current_max_a * 1.1)
+        self._set_protection(channel, ovp_v, ocp_a)
+        self._protected.add(channel)
+
+    def set_output(self, channel: int, voltage_v: float, current_a: float) -> None:
+        self._require_open()
+        self._check_channel(channel)
+        self._check_range("voltage_v", voltage_v, self.settings.voltage_max_v)
+        self._check_range("current_a", current_a, self.settings.current_max_a)
+        self._set_output(channel, voltage_v, current_a)
+
+    def output_on(self, channel: int) -> None:
+        self._require_open()
+        self._check_channel(channel)
+        if channel not in self._protected:
+            raise DriverStateError(f"ch{channel}: set_protection() before output_on()", device=self.name)
+        self._switch(channel, True)
+        self.assert_ok(channel)
+
+    def output_off(self, channel: int) -> None:
+        self._require_open()
+        self._check_channel(channel)
+        self._switch(channel, False)
+
+    def read(self, channel: int) -> ChannelReading:
+        self._require_open()
+        self._check_channel(channel)
+        return self._read(channel)
+
+    def clear_trip(self, channel: int) -> None:
+        self._require_open()
+        self._check_channel(channel)
+        self._clear_trip(channel)
+
+    def assert_ok(self, channel: int) -> ChannelReading:
+        """Read the channel; raise HardwareFault (fault "ovp"/"ocp"/"otp") if a protection tripped."""
+        r = self.read(channel)
+        if r.tripped:
+            raise HardwareFault(
+                f"ch{channel}: {r.tripped.upper()} protection tripped, output off (set "
+                f"{r.voltage_set_v:.2f} V / {r.current_set_a:.3f} A, OVP {r.ovp_v:.2f} V, "
+                f"OCP {r.ocp_a:.3f} A); clear_trip() before switching on again",
+                fault=r.tripped, device=self.name)
+        return r
+
+    def _close(self) -> None:
+        self._protected.clear()
+        self._disconnect()
+
+    def _disconnect(self) -> None:
+        raise NotImplementedError
