@@ -1,0 +1,227 @@
+"""Spot location: the paper's method (Section 2.5, steps 1-3) and the station's default.
+
+Both take a 2-D array of raw counts (a full frame or a read-out window whose top-left pixel is at
+``origin`` = (col0, row0) of the sensor) and return (candidates, rejections) in full-frame pixel
+coordinates (u = column, (0, 0) = centre of the top-left pixel). Pure functions, no I/O.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.special import erf
+
+from host.detection.config import DetectionConfig
+from host.detection.types import Rejection, Spot
+
+
+def estimate_noise_counts(img: np.ndarray) -> float:
+    """Robust per-pixel noise sigma (temporal + fixed pattern) from horizontal neighbour
+    differences (MAD over a sparse grid of rows and pixel pairs, ~10k differences for a full frame):
+    spots, edges and defects barely move the median."""
+    f = np.asarray(img, np.float32)
+    step = max(1, int(np.sqrt(f.size / 10000.0)))
+    d = (f[::step, 1::2] - f[::step, 0:-1:2][:, :f[::step, 1::2].shape[1]]).ravel()
+    if d.size < 8:
+        return 1.0
+    med = np.median(d)
+    s = 1.4826 * float(np.median(np.abs(d - med))) / np.sqrt(2.0)
+    return max(s, 0.3)   # quantisation floor (1/sqrt(12) counts)
+
+
+# ----------------------------------------------------------------------------------------------
+# The paper's method, as printed
+# ----------------------------------------------------------------------------------------------
+def locate_paper(img, config: DetectionConfig = DetectionConfig(), origin=(0, 0),
+                 expected: int | None = None):
+    """Steps 1-3 of Section 2.5: T = mean + 3.5 std of the whole image (Eq. 1); 8-connected
+    components of f >= T (OpenCV); identification by size (``paper_min_area``..``paper_max_area``)
+    and grey level (the ``expected`` brightest by summed grey); weighted centroid of the thresholded
+    grey values F (Eq. 2, background pedestal included, as printed)."""
+    f = np.asarray(img)
+    if f.ndim != 2:
+        raise ValueError(f"frame must be 2-D, got shape {f.shape}")
+    H, W = f.shape
+    ff = f.astype(np.float32)
+    T = float(ff.mean() + config.paper_k_sigma * ff.std())
+    mask = ff >= T
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=8)
+    idx = np.flatnonzero(mask)
+    lab = labels.ravel()[idx]
+    val = ff.ravel()[idx].astype(np.float64)
+    rows, cols = np.divmod(idx, W)
+    s = np.bincount(lab, weights=val, minlength=n)
+    su = np.bincount(lab, weights=val * cols, minlength=n)
+    sv = np.bincount(lab, weights=val * rows, minlength=n)
+    peak = np.zeros(n)
+    np.maximum.at(peak, lab, val)
+    c0, r0 = origin
+    cands, rejected = [], []
+    for i in range(1, n):
+        u, v = su[i] / s[i] + c0, sv[i] / s[i] + r0
+        area = int(stats[i, cv2.CC_STAT_AREA])
+        if not (config.paper_min_area <= area <= config.paper_max_area):
+            rejected.append(Rejection(float(u), float(v), "size"))
+            continue
+        cands.append(Spot(float(u), float(v), float(s[i]), float(peak[i]), area))
+    cands.sort(key=lambda sp: -sp.sum)
+    keep = config.expected_targets if expected is None else expected
+    for sp in cands[keep:]:
+        rejected.append(Rejection(sp.u, sp.v, "grey_level"))
+    return cands[:keep], rejected
+
+
+# ----------------------------------------------------------------------------------------------
+# The default method: top-hat candidates, background-plane-subtracted windowed centroid
+# ----------------------------------------------------------------------------------------------
+_TOPHAT_KERNEL = cv2.getStructuringElement(cv2.MORPH_RECT, (7, 7))
+
+
+def _ring_design(R, Wr):
+    n = 2 * (R + Wr) + 1
+    dv, du = np.mgrid[-(R + Wr):R + Wr + 1, -(R + Wr):R + Wr + 1]
+    ring = np.maximum(np.abs(du), np.abs(dv)) > R
+    return n, du, dv, ring
+
+
+def _fit_plane(vals, du, dv, sigma):
+    """Robust plane through the ring (2 passes, dropping > 5 sigma outliers such as hot or dead
+    pixels). Returns (coefficients (3,), residual RMS)."""
+    A = np.stack([np.ones_like(du, dtype=float), du, dv], 1)
+    keep = np.ones(len(vals), bool)
+    for _ in range(2):
+        coef, *_ = np.linalg.lstsq(A[keep], vals[keep], rcond=None)
+        res = vals - A @ coef
+        new_keep = np.abs(res) <= max(5.0 * sigma, 3.0 * np.median(np.abs(res[keep])) * 1.4826)
+        if new_keep.sum() < 6 or np.array_equal(new_keep, keep):
+            break
+        keep = new_keep
+    rms = float(np.sqrt(np.mean(res[keep] ** 2)))
+    return coef, rms
+
+
+def _gauss_fit(s, du, dv, u_c, v_c):
+    """Least-squares fit of a pixel-integrated circular Gaussian (amplitude, u, v, sigma) to the
+    background-subtracted window ``s``; returns (u, v) offsets from the window centre."""
+    x_lo, x_hi = du - 0.5, du + 0.5
+    y_lo, y_hi = dv - 0.5, dv + 0.5
+    r2 = np.sqrt(2.0)
+
+    def model(p):
+        a, u, v, sg = p
+        fx = 0.5 * (erf((x_hi - u) / (r2 * sg)) - erf((x_lo - u) / (r2 * sg)))
+        fy = 0.5 * (erf((y_hi - v) / (r2 * sg)) - erf((y_lo - v) / (r2 * sg)))
+        return a * fx * fy
+
+    p0 = [float(s.sum()), u_c, v_c, 0.8]
+    r = least_squares(lambda p: (model(p) - s).ravel(), p0, method="lm", x_scale="jac")
+    return float(r.x[1]), float(r.x[2])
+
+
+def locate_default(img, config: DetectionConfig = DetectionConfig(), origin=(0, 0)):
+    """The station's detector. Candidates: a 7x7 white top-hat (removes the background, its
+    gradient and the blind/lens edges) above ``detect_k_sigma`` noise sigmas. Each candidate: a
+    robust plane fitted to a ring around a (2R+1)^2 window at the peak, subtracted; dead pixels in the
+    window repaired from their neighbours; centre = centroid of the background-free window, the
+    window re-centred until it settles (or a Gaussian fit, ``refine="gaussian"``). Rejections:
+    truncated by the window/sensor border, non-flat ring (blind/lens edge, a neighbour), saturated,
+    hot pixel, merged, too faint; each with its reason."""
+    f = np.asarray(img)
+    if f.ndim != 2:
+        raise ValueError(f"frame must be 2-D, got shape {f.shape}")
+    H, W = f.shape
+    ff = f.astype(np.float32)
+    sigma = config.noise_sigma_counts or estimate_noise_counts(ff)
+    th = cv2.morphologyEx(ff, cv2.MORPH_TOPHAT, _TOPHAT_KERNEL, borderType=cv2.BORDER_REPLICATE)
+    mask = th > max(config.detect_k_sigma * sigma, config.min_peak_counts)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=8)
+    c0, r0 = origin
+    R, Wr = config.window_radius_px, config.ring_width_px
+    nbox, DU, DV, RING = _ring_design(R, Wr)
+    WIN = ~RING
+    ring_du, ring_dv = DU[RING].astype(float), DV[RING].astype(float)
+    geo = config.geometry
+    peaks = []
+    for i in range(1, n):
+        x, y, w, h, area = stats[i]
+        sub = np.where(labels[y:y + h, x:x + w] == i, ff[y:y + h, x:x + w], -np.inf)
+        k = int(np.argmax(sub))
+        peaks.append((y + k // w, x + k % w, int(area)))
+    spots, rejected = [], []
+    P = np.array([(p[0], p[1]) for p in peaks], float).reshape(-1, 2)
+    for j, (pr, pc, area) in enumerate(peaks):
+        u_pk, v_pk = float(pc + c0), float(pr + r0)
+        if pr - R < 0 or pc - R < 0 or pr + R >= H or pc + R >= W:
+            rejected.append(Rejection(u_pk, v_pk, "truncated_border"))
+            continue
+        if len(P) > 1:
+            dist = np.max(np.abs(P - P[j]), axis=1)
+            dist[j] = np.inf
+            if np.any(dist <= 2 * R):
+                rejected.append(Rejection(u_pk, v_pk, "merged"))
+                continue
+        flags = []
+        reason = None
+        cr, cc = pr, pc
+        ou = ov = tot = 0.0
+        for _ in range(4):   # re-centre the window until the centroid is within its centre pixel
+            b0r, b0c = cr - R - Wr, cc - R - Wr
+            box = ff[max(b0r, 0):b0r + nbox, max(b0c, 0):b0c + nbox]
+            okr = slice(max(-b0r, 0), max(-b0r, 0) + box.shape[0])
+            okc = slice(max(-b0c, 0), max(-b0c, 0) + box.shape[1])
+            ring_m = RING[okr, okc]
+            coef, rms = _fit_plane(box[ring_m].astype(float), DU[okr, okc][ring_m].astype(float),
+                                   DV[okr, okc][ring_m].astype(float), sigma)
+            win = ff[cr - R:cr + R + 1, cc - R:cc + R + 1].astype(float)
+            du, dv = DU[WIN].reshape(win.shape), DV[WIN].reshape(win.shape)
+            plane = coef[0] + coef[1] * du + coef[2] * dv
+            s = win - plane
+            dead = win <= 0.0
+            if dead.any():
+                s = s.copy()
+                for (a, b) in zip(*np.nonzero(dead)):
+                    nb = [s[a2, b2] for a2, b2 in ((a - 1, b), (a + 1, b), (a, b - 1), (a, b + 1))
+                          if 0 <= a2 < s.shape[0] and 0 <= b2 < s.shape[1] and not dead[a2, b2]]
+                    s[a, b] = float(np.mean(nb)) if nb else 0.0
+                if "repaired_pixel" not in flags:
+                    flags.append("repaired_pixel")
+            tot = s.sum()
+            if tot <= 0:
+                break
+            ou, ov = float((s * du).sum() / tot), float((s * dv).sum() / tot)
+            if abs(ou) <= 0.5 and abs(ov) <= 0.5:
+                break
+            nr, nc = cr + int(round(ov)), cc + int(round(ou))
+            if nr - R < 0 or nc - R < 0 or nr + R >= H or nc + R >= W:
+                reason = "truncated_border"
+                break
+            cr, cc = nr, nc
+        u_c, v_c = float(cc + c0), float(cr + r0)
+        if reason is None:
+            neigh = s[R - 1:R + 2, R - 1:R + 2].copy()
+            pk = float(neigh[1, 1])
+            neigh[1, 1] = -np.inf
+            if (win >= config.saturation_counts).any():
+                reason = "saturated"
+            elif pk > 0 and pk > config.hot_pixel_ratio * max(float(neigh.max()), sigma):
+                reason = "hot_pixel"
+            elif rms > config.flatness_k_sigma * sigma:
+                rad = geo.radial_px(u_c, v_c)
+                if abs(rad - geo.blind_radius_px) < config.edge_margin_px:
+                    reason = "truncated_blind"
+                elif abs(rad - geo.lens_radius_px) < config.edge_margin_px:
+                    reason = "truncated_lens"
+                else:
+                    reason = "background_not_flat"
+            elif tot < config.min_sum_counts:
+                reason = "too_faint"
+        if reason is not None:
+            if reason == "hot_pixel":
+                rejected.append(Rejection(u_pk, v_pk, reason))
+            else:
+                rejected.append(Rejection(u_c + ou, v_c + ov, reason))
+            continue
+        if config.refine == "gaussian":
+            ou, ov = _gauss_fit(s, du, dv, ou, ov)
+        spots.append(Spot(u_c + ou, v_c + ov, float(tot), float(s.max()), area, None, flags))
+    return spots, rejected
