@@ -9,6 +9,7 @@ Request ``{"op": NAME, ...}`` -> reply ``{"ok": true, "result": ...}`` or ``{"ok
     advance     {"dt_s": s}                -> virtual now_s
     sleep       {"dt_s": s}                -> virtual now_s (instant at time_scale 0, else waits)
     settle_heaters {"tol_c": c, "max_s": s} -> {"advanced_s", "stable"}
+    reset                                  -> null; the world back to power-on (clock 0)
     endpoints                              -> the device endpoints
     shutdown                               -> null, then the host exits
 """
@@ -77,6 +78,9 @@ class ControlServer:
             return w.clock.now_s()
         if op == "settle_heaters":
             return w.settle_heaters(float(req.get("tol_c", 0.5)), float(req.get("max_s", 3600.0)))
+        if op == "reset":
+            w.reset()
+            return None
         if op == "endpoints":
             return self.endpoints
         if op == "shutdown":
@@ -147,6 +151,9 @@ class ControlClient:
 
     def advance(self, dt_s: float) -> float:
         return self.call("advance", dt_s=dt_s)
+
+    def reset(self) -> None:
+        self.call("reset")
 
     def sleep(self, dt_s: float) -> float:
         return self.call("sleep", dt_s=dt_s)

@@ -28,7 +28,7 @@ class World:
     def __init__(self, cfg: SimConfig):
         self.cfg = cfg
         self.clock = VirtualClock(cfg.time_scale)
-        self.lock = threading.RLock()
+        self.lock = getattr(self, "lock", None) or threading.RLock()
         rng = np.random.default_rng(cfg.seed)
         self.axes = {"x": Axis("x", cfg.table.x, rng), "z": Axis("z", cfg.table.z, rng)}
         self.heaters = HeaterBank(cfg.heaters)
@@ -36,6 +36,11 @@ class World:
         self.fault_log: list[str] = []
         for f in cfg.faults:
             self.set_fault(f)
+
+    def reset(self) -> None:
+        """Back to the power-on state of the same config (clock at 0, faults cleared, not homed)."""
+        with self.lock:
+            self.__init__(self.cfg)
 
     # ---------------------------------------------------------------------------- stable accessors
     def table_pose_deg(self) -> tuple[float, float]:

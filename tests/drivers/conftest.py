@@ -1,0 +1,59 @@
+"""Fixtures of the driver tests: one simulator host per test module (out of process, 127.0.0.1,
+ephemeral ports, instant clock), reset to power-on before each test, and the real drivers wired to
+its endpoints over their real transports."""
+from __future__ import annotations
+
+import pytest
+
+from drivers import registry
+from drivers.sim.launcher import start_simulators
+
+TABLE_DRIVERS = ("modbus_tcp", "modbus_rtu", "ascii")
+SUPPLY_DRIVERS = ("scpi", "rd60xx")
+SIM_NAME = {"modbus_tcp": "table_tcp", "modbus_rtu": "table_rtu", "ascii": "table_ascii",
+            "scpi": "supply_scpi", "rd60xx": "supply_rd60xx"}
+TIMEOUT_S = 0.4
+
+
+def driver_settings(sim, driver: str, **extra) -> dict:
+    ep = sim.endpoint(SIM_NAME[driver])
+    if driver == "modbus_tcp":
+        return {"host": ep["host"], "port": ep["port"], "timeout_s": TIMEOUT_S, **extra}
+    if driver in ("modbus_rtu", "ascii"):
+        return {"port": ep["url"], "timeout_s": TIMEOUT_S, **extra}
+    if driver == "scpi":
+        return {"host": ep["host"], "port": ep["port"], "timeout_s": TIMEOUT_S, **extra}
+    if driver == "rd60xx":
+        return {"units": [{"channel": c, "unit_id": c, "port": ep["url"]} for c in (1, 2, 3)],
+                "timeout_s": TIMEOUT_S, **extra}
+    raise KeyError(driver)
+
+
+@pytest.fixture(scope="module")
+def sim():
+    with start_simulators({"time_scale": 0, "seed": 7}) as handle:
+        yield handle
+
+
+@pytest.fixture
+def ctl(sim):
+    """The control client, with the world reset to power-on."""
+    sim.control.reset()
+    yield sim.control
+    sim.control.clear_faults()
+
+
+@pytest.fixture(params=TABLE_DRIVERS)
+def table(request, sim, ctl):
+    drv = registry.create("table", request.param, driver_settings(sim, request.param))
+    drv.sim_name = SIM_NAME[request.param]
+    with drv:
+        yield drv
+
+
+@pytest.fixture(params=SUPPLY_DRIVERS)
+def supply(request, sim, ctl):
+    drv = registry.create("heater", request.param, driver_settings(sim, request.param))
+    drv.sim_name = SIM_NAME[request.param]
+    with drv:
+        yield drv
