@@ -1,0 +1,45 @@
+"""`irhs detect`: control points of frame files, one JSON object per frame."""
+NAME = "detect"
+HELP = "locate the target spots in frames (16-bit PNG or .npy), one JSON line per frame"
+DESCRIPTION = (
+    "Locate the heater-target spots in each FRAME (16-bit grey PNG or .npy of 384x288 14-bit counts) "
+    "and print one JSON object per frame: {\"frame\", \"spots\": [{u, v, sum, peak, area, target, "
+    "flags}], \"rejected\": [{u, v, reason}], \"flags\", \"method\"}. Pixels: u = column, (0, 0) = centre "
+    "of the top-left pixel. Without predictions targets are assigned only with --radial-order. "
+    "An unreadable or wrongly sized frame gets an error line on stderr; the others are still "
+    "processed and the exit code is then 1.")
+
+
+def add_arguments(parser):
+    parser.add_argument("frames", nargs="+", metavar="FRAME", help="frame files (.png or .npy)")
+    parser.add_argument("--method", choices=("paper", "default"), default="default",
+                        help="the paper's method as printed, or the station's default (default)")
+    parser.add_argument("--json", action="store_true",
+                        help="JSON output (the only format; accepted for scripts that pass it)")
+    parser.add_argument("--radial-order", nargs="+", type=int, metavar="TARGET",
+                        help="target numbers innermost first, for the paper's radial matching")
+
+
+def run(args) -> int:
+    import json
+    import sys
+
+    from host.detection import detect
+    from host.errors import InputError
+    from host.frames.io import read_frame
+
+    if args.radial_order is not None and (len(set(args.radial_order)) != len(args.radial_order)
+                                          or min(args.radial_order) < 1):
+        raise InputError("must be distinct target numbers >= 1", field="--radial-order",
+                         value=args.radial_order)
+    failed = 0
+    for path in args.frames:
+        try:
+            pixels = read_frame(path)
+        except InputError as exc:
+            print(f"irhs detect: error: {exc}", file=sys.stderr)
+            failed += 1
+            continue
+        result = detect(pixels, args.method, radial_order=args.radial_order)
+        print(json.dumps(result.as_dict(frame=path)), flush=True)
+    return 1 if failed else 0

@@ -1,0 +1,62 @@
+"""`irhs render`: one simulated infrared frame of the heater targets, for inspection and tests."""
+NAME = "render"
+HELP = "render a simulated frame (16-bit PNG or .npy) of the targets at a table pose"
+DESCRIPTION = (
+    "Render the frame the camera described by a RESULT.json (intrinsics and extrinsics: mount and "
+    "target positions) would take at table pose OMEGA_X_DEG OMEGA_Z_DEG, with the frame simulator's "
+    "default physics (PSF, Planck band radiance, ambient gradient, blind centre, NETD and fixed-pattern "
+    "noise, defects, 14-bit ADC). --out F.png writes a 16-bit grey PNG, F.npy a numpy array; "
+    "--truth writes the exact projected pixel and state of every target.")
+
+
+def add_arguments(parser):
+    parser.add_argument("--model", required=True, metavar="RESULT.json",
+                        help="camera model and geometry (a RESULT.json with an extrinsics block)")
+    parser.add_argument("--pose", required=True, nargs=2, type=float,
+                        metavar=("OMEGA_X_DEG", "OMEGA_Z_DEG"), help="table angles, degrees (Eq. 4)")
+    parser.add_argument("--out", required=True, metavar="F.png", help="output frame (.png or .npy)")
+    parser.add_argument("--truth", metavar="TRUTH.json", help="also write the truth of each target")
+    parser.add_argument("--temps", nargs="+", type=float, metavar="TEMP_C",
+                        help="heater temperatures in C, one per target (default 400 350 300)")
+    parser.add_argument("--seed", type=int, default=0, help="temporal-noise seed (default 0)")
+    parser.add_argument("--glints", type=int, default=0, metavar="N",
+                        help="spurious reflections per target (default 0)")
+    parser.add_argument("--ideal", action="store_true",
+                        help="no noise, no defects, no ambient gradient")
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from host.calibration.obsio import parse_result_json
+    from host.errors import InputError
+    from host.frames import DEFAULT_TEMPS_C, RenderSettings, render_frame
+    from host.frames.io import FRAME_SUFFIXES, write_frame, write_truth_json
+
+    if Path(args.out).suffix.lower() not in FRAME_SUFFIXES:
+        raise InputError(f"output must end in one of {FRAME_SUFFIXES}", field="--out", value=args.out)
+    try:
+        text = Path(args.model).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError("no such file", path=args.model) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read: {exc}", path=args.model) from exc
+    model, extrinsics = parse_result_json(text, args.model)
+    if extrinsics is None:
+        raise InputError("needs an 'extrinsics' block (mount and target positions) to place the "
+                         "targets", path=args.model, field="extrinsics")
+    K = len(extrinsics.targets)
+    temps = tuple(args.temps) if args.temps else tuple(DEFAULT_TEMPS_C[:K]) + (DEFAULT_TEMPS_C[-1],) * max(0, K - 3)
+    if len(temps) != K:
+        raise InputError(f"needs one temperature per target ({K})", field="--temps", value=list(temps))
+    if any(not (-50.0 <= t <= 1000.0) for t in temps):
+        raise InputError("temperatures must be within -50..1000 C", field="--temps", value=list(temps))
+    if args.glints < 0:
+        raise InputError("must be >= 0", field="--glints", value=args.glints)
+    settings = RenderSettings.ideal() if args.ideal else RenderSettings()
+    settings = settings.replace(glints_per_target=args.glints)
+    frame = render_frame(model, extrinsics, temps, args.pose[0], args.pose[1], settings, args.seed)
+    write_frame(args.out, frame.pixels)
+    if args.truth:
+        write_truth_json(args.truth, frame)
+    return 0
