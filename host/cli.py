@@ -31,6 +31,20 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+class _BrokenCommand:
+    """Stands in for a command module that failed to import, so the other commands keep working
+    and this one says why it cannot run (exit 70) instead of the whole CLI failing."""
+
+    def __init__(self, name: str, exc: BaseException):
+        self.NAME, self.HELP = name, f"(unavailable: {type(exc).__name__}: {exc})"
+        self._exc = exc
+
+    def run(self, args) -> int:
+        print(f"irhs {self.NAME}: cannot load the command: {type(self._exc).__name__}: {self._exc}",
+              file=sys.stderr)
+        return 70
+
+
 def _command_modules():
     import host.commands as pkg
 
@@ -38,7 +52,11 @@ def _command_modules():
     for info in sorted(pkgutil.iter_modules(pkg.__path__), key=lambda i: i.name):
         if info.name.startswith("_"):
             continue
-        mod = importlib.import_module(f"host.commands.{info.name}")
+        try:
+            mod = importlib.import_module(f"host.commands.{info.name}")
+        except Exception as exc:  # noqa: BLE001 - one broken command must not hide the others
+            mods.append(_BrokenCommand(info.name.replace("_", "-"), exc))
+            continue
         if hasattr(mod, "NAME") and hasattr(mod, "run"):
             mods.append(mod)
     return mods

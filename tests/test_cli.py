@@ -26,3 +26,14 @@ def test_no_subcommand_exits_2():
 def test_version_prints():
     r = run_irhs("version")
     assert r.returncode == 0 and r.stdout.strip()
+
+
+def test_broken_command_module_does_not_hide_others(tmp_path, monkeypatch):
+    import host.commands
+    from host import cli
+
+    (tmp_path / "zz_broken.py").write_text("import no_such_module_xyz\nNAME='zz'\n")
+    monkeypatch.setattr(host.commands, "__path__", [*host.commands.__path__, str(tmp_path)])
+    names = [m.NAME for m in cli._command_modules()]
+    assert "version" in names and "zz-broken" in names
+    assert cli.main(["zz-broken"]) == 70
