@@ -39,7 +39,10 @@ class CalibrationOptions:
     larger because the ideal model does not fit exactly); points whose residual exceeds
     ``outlier_sigma`` robust standard deviations (1.4826 MAD) are reported as outliers and,
     with ``refit_inliers``, dropped before a final plain least-squares solve.
-    ``select_order``: choose N by held-out poses among ``order_candidates`` (see select_order)."""
+    ``select_order``: choose N by held-out poses among ``order_candidates`` (see select_order).
+    Tolerances are MINPACK's: ``gtol`` bounds the cosine between the residual vector and every
+    Jacobian column (1e-4 stops once the remaining image-space gain is far below the noise; the
+    target distances and camera offset lie in a long, nearly flat valley of the cost)."""
 
     order: int = 4
     offset_form: str = "printed"
@@ -55,7 +58,7 @@ class CalibrationOptions:
     cv_folds: int = 5
     ftol: float = 1e-12
     xtol: float = 1e-12
-    gtol: float = 1e-12
+    gtol: float = 1e-4
     max_nfev: int = 500
 
 
@@ -128,9 +131,13 @@ def identifiable_parameters(n_targets: int, order: int) -> int:
 
 
 def _points_in_camera(ex: Extrinsics, obs: Observations):
-    Rpb = R_P_B(obs.omega_x_deg, obs.omega_z_deg)
+    return _points_in_camera_rpb(ex, R_P_B(obs.omega_x_deg, obs.omega_z_deg), obs.target_idx0)
+
+
+def _points_in_camera_rpb(ex: Extrinsics, Rpb, target_idx0):
+    """Eq. 3 for rows with table rotations ``Rpb`` (n,3,3) and 0-based target indices."""
     Rcp = rot_y(np.radians(ex.beta_deg)) @ rot_x(np.radians(ex.alpha_deg)) @ rot_z(np.radians(ex.phi_deg))
-    X_P = np.einsum("nij,nj->ni", Rpb, np.asarray(ex.targets, float)[obs.target_idx0])
+    X_P = np.matmul(Rpb, np.asarray(ex.targets, float)[target_idx0][:, :, None])[:, :, 0]
     t = np.asarray(ex.camera_xyz, float)
     return (X_P - t) @ Rcp.T if ex.offset_form == "correct" else X_P @ Rcp.T - t
 
@@ -161,7 +168,7 @@ class _Problem:
         self.n_int = 3 if kind == "ideal" else 4 + order
         self.nx = self.n_ext + self.n_int
         self._free_cols = np.delete(np.arange(3 * n_targets), 2)           # drop B_Z_D1
-        self._rows_of = [np.flatnonzero(self.tgt == j) for j in range(n_targets)]
+        self._rows = np.arange(self.n)
         self._cache_x = None
         self._pscale = RHO_SCALE_PX ** np.array([1.0] + [1.0 - i for i in range(2, order + 1)])  # da/db
         self.jac_costs: list = []
@@ -194,6 +201,17 @@ class _Problem:
         return ex, intr
 
     # -- evaluation
+    def residual_only(self, x):
+        """Residuals without the Jacobian (for scipy's finite-difference comparison)."""
+        ex, intr = self.unpack(x)
+        Xc = _points_in_camera_rpb(ex, self.Rpb, self.tgt)
+        if self.kind == "ideal":
+            uv = intr.project(Xc)[0]
+        else:
+            uv = intr.project_jac(Xc, jac=False, clamp=True)[0]
+        uv = np.where(np.isfinite(uv), uv, np.array([intr.u0, intr.v0]) + 1e3)
+        return (uv - self.uv_obs).ravel()
+
     def evaluate(self, x):
         if self._cache_x is not None and np.array_equal(x, self._cache_x):
             return self._cache
@@ -225,14 +243,12 @@ class _Problem:
         J = np.zeros((self.n, 2, self.nx))
         # targets: d Xc / d X_D = Rcp Rpb (scattered into each row's own target columns)
         J_t = np.matmul(J_X @ Rcp, self.Rpb)                                    # (n,2,3)
-        full = np.zeros((self.n, 2, 3 * self.K))
-        for j in range(self.K):
-            m = self._rows_of[j]
-            full[m, :, 3 * j:3 * j + 3] = J_t[m]
-        J[:, :, :o] = full[:, :, self._free_cols]
+        full = np.zeros((self.n, 2, self.K, 3))
+        full[self._rows, :, self.tgt, :] = J_t
+        J[:, :, :o] = full.reshape(self.n, 2, 3 * self.K)[:, :, self._free_cols]
         # angles alpha, beta, phi: d Xc = dR Y
-        dRs = np.stack([Ry @ _drot("x", al) @ Rz, _drot("y", be) @ Rx @ Rz, Ry @ Rx @ _drot("z", ph)])
-        dXc = np.einsum("aij,nj->nia", dRs, Y)                                  # (n,3,3 angles)
+        dRs = (Ry @ _drot("x", al) @ Rz, _drot("y", be) @ Rx @ Rz, Ry @ Rx @ _drot("z", ph))
+        dXc = np.stack([Y @ dR.T for dR in dRs], -1)                            # (n,3,3)
         J[:, :, o:o + 3] = np.matmul(J_X, dXc)
         J[:, :, o + 3:o + 6] = -(J_X if self.form == "printed" else J_X @ Rcp)
         J[:, :, self.n_ext:] = J_p
@@ -251,14 +267,18 @@ class _Problem:
 
 def _solve(prob: _Problem, x0, opt: CalibrationOptions, loss=None, f_scale=1.0):
     prob.jac_costs = []
-    jac = prob.jac if opt.jacobian == "analytic" else opt.jacobian
+    analytic = opt.jacobian == "analytic"
+    jac = prob.jac if analytic else opt.jacobian
+    fun = prob.fun if analytic else prob.residual_only
+    # max_nfev counts Jacobian evaluations too for finite differences: scale it alike
+    nfev = opt.max_nfev if analytic else opt.max_nfev * (prob.nx + 1)
     if loss is None:
-        res = least_squares(prob.fun, x0, jac=jac, method="lm", x_scale="jac", ftol=opt.ftol,
-                            xtol=opt.xtol, gtol=opt.gtol, max_nfev=opt.max_nfev)
-    else:
-        res = least_squares(prob.fun, x0, jac=jac, method="trf", x_scale="jac", loss=loss,
-                            f_scale=f_scale, ftol=opt.ftol, xtol=opt.xtol, gtol=opt.gtol,
-                            max_nfev=opt.max_nfev)
+        res = least_squares(fun, x0, jac=jac, method="lm", x_scale="jac", ftol=opt.ftol,
+                            xtol=opt.xtol, gtol=opt.gtol, max_nfev=nfev)
+    else:   # trf's gtol is on the scaled gradient norm, not a cosine: keep it tight
+        res = least_squares(fun, x0, jac=jac, method="trf", x_scale="jac", loss=loss,
+                            f_scale=f_scale, ftol=opt.ftol, xtol=opt.xtol, gtol=1e-10,
+                            max_nfev=nfev)
     r = prob.fun(res.x)
     history = list(prob.jac_costs) + [float(r @ r)]
     if opt.jacobian != "analytic":
@@ -314,6 +334,18 @@ def _check_rank(prob: _Problem, x, what: str):
         raise InputError(f"degenerate pose set: the parameters are not determined ({what}, "
                          f"condition {sv[0] / max(sv[-1], 1e-300):.1e})", field="pose",
                          value=len(np.unique(prob.obs.pose)))
+
+
+def _generic_point(prob: _Problem, x):
+    """A deterministic perturbation of the guess: the rank test there finds structural
+    degeneracies of the pose set, not the special symmetry of a guess (targets on the axis)."""
+    rng = np.random.default_rng(12345)
+    xg = x.copy()
+    o = 3 * prob.K - 1
+    xg[:o] += rng.uniform(-0.5, 0.5, o)
+    xg[o:o + 3] += np.radians(rng.uniform(-2, 2, 3))
+    xg[o + 3:o + 6] += rng.uniform(-0.2, 0.2, 3)
+    return xg
 
 
 def _std(prob: _Problem, x, r, J):
@@ -380,10 +412,10 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
     # step 1: ideal model
     p1 = _Problem(observations, K, opt.offset_form, opt.fixed_z1, "ideal", opt.order, W, H)
     x1 = p1.pack(ex0, EquidistantModel(guess.u0, guess.v0, guess.f_px, W, H))
+    _check_rank(p1, _generic_point(p1, x1), "step 1")
     loss = opt.robust_loss
     res1, hist1 = _solve(p1, x1, opt, loss, opt.robust_scale_step1_px)
     ex1, ideal = p1.unpack(res1.x)
-    _check_rank(p1, res1.x, "at the step-1 solution")
 
     # step 2: polynomial from the ideal model over the observed field
     Xc1 = p1.evaluate(res1.x)[2]

@@ -110,7 +110,9 @@ def _poly_image_plane(X, poly_full, lut, jac=False, clamp=False):
         powers = rho[:, None] ** np.arange(len(poly_full))[None, :]
         drho_dc = rs[:, None] * powers / D[:, None]
     J_X = _radial_jac(X, rs, rho, drho_dr, drho_dz)
-    J_c = np.stack([drho_dc * (X[:, 0] / rs)[:, None], drho_dc * (X[:, 1] / rs)[:, None]], 1)
+    J_c = np.empty((len(X), 2, len(poly_full)))
+    J_c[:, 0, :] = drho_dc * (X[:, 0] / rs)[:, None]
+    J_c[:, 1, :] = drho_dc * (X[:, 1] / rs)[:, None]
     return up, vp, ok, J_X, J_c
 
 
@@ -271,16 +273,17 @@ class ScaramuzzaModel:
         if not jac:
             return _finish(uv, valid)
         J_plane, J_c = out[3], out[4]
-        A = np.array([[self.k, self.s], [0.0, 1.0]])
-        J_X = np.einsum("ij,njk->nik", A, J_plane)
-        J_p = np.zeros((len(X), 2, 4 + self.order))
+        J_X = J_plane.copy()                                   # A = [[k, s], [0, 1]] applied
+        J_X[:, 0, :] = self.k * J_plane[:, 0, :] + self.s * J_plane[:, 1, :]
+        J_p = np.empty((len(X), 2, 4 + self.order))
+        J_p[:, :, :4] = 0.0
         J_p[:, 0, 0] = 1.0
         J_p[:, 1, 1] = 1.0
         J_p[:, 0, 2] = up
         J_p[:, 0, 3] = vp
-        J_a = np.einsum("ij,njk->nik", A, J_c)           # w.r.t. [a0, a1, a2, ...]
-        J_p[:, :, 4] = J_a[:, :, 0]
-        J_p[:, :, 5:] = J_a[:, :, 2:]
+        J_c = np.delete(J_c, 1, axis=2)                        # w.r.t. [a0, a2, a3, ...]
+        J_p[:, 0, 4:] = self.k * J_c[:, 0, :] + self.s * J_c[:, 1, :]
+        J_p[:, 1, 4:] = J_c[:, 1, :]
         if clamp:
             return uv, valid, J_X, J_p
         return _finish(uv, valid, J_X, J_p)

@@ -125,7 +125,7 @@ def format_obs_csv(obs: Observations) -> str:
 
 
 def read_obs_csv(path, n_targets: int | None = None) -> Observations:
-    return parse_obs_csv(_read_text(path), str(path), n_targets)
+    return parse_obs_csv(read_text(path), str(path), n_targets)
 
 
 # --------------------------------------------------------------------------- GUESS.json
@@ -182,7 +182,7 @@ def parse_guess_json(text: str, path="GUESS.json") -> CalibrationGuess:
 
 
 def read_guess_json(path) -> CalibrationGuess:
-    return parse_guess_json(_read_text(path), str(path))
+    return parse_guess_json(read_text(path), str(path))
 
 
 # --------------------------------------------------------------------------- RESULT.json
@@ -342,10 +342,11 @@ def parse_model(text: str, path) -> ScaramuzzaModel | OCamModel:
 
 
 def load_model(path) -> ScaramuzzaModel | OCamModel:
-    return parse_model(_read_text(path), str(path))
+    return parse_model(read_text(path), str(path))
 
 
-def _read_text(path) -> str:
+def read_text(path) -> str:
+    """The text of a file; a missing or unreadable file is an InputError naming it."""
     try:
         return Path(path).read_text(encoding="utf-8")
     except FileNotFoundError:
