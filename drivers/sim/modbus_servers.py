@@ -67,6 +67,23 @@ class _ModbusSimServer:
             return data[: max(len(data) // 2, 1)]
         return data
 
+    def _wrap_new_connection(self, make_handler):
+        """While 'lost_comms' is active, requests never reach the device: incoming bytes are
+        swallowed before framing (nothing executed, nothing answered)."""
+        def new_connection():
+            handler = make_handler()
+            receive = handler.callback_data
+
+            def callback_data(data: bytes, addr=None) -> int:
+                fault = self.world.comm_fault(self.name, consume=False)
+                if fault is not None and fault.kind == "lost_comms":
+                    self.world.comm_fault(self.name)
+                    return len(data)
+                return receive(data, addr)
+            handler.callback_data = callback_data
+            return handler
+        return new_connection
+
     async def _comm_fault_hook(self):
         """Called once per request; returns an exception code to answer with, or None."""
         from pymodbus.constants import ExcCodes
@@ -93,6 +110,7 @@ class _ModbusSimServer:
         self._server = ModbusTcpServer(self._devices(), framer=framer,
                                        address=(self.world.cfg.host, 0),
                                        trace_packet=self._trace_packet)
+        self._server.callback_new_connection = self._wrap_new_connection(self._server.callback_new_connection)
         await self._server.serve_forever(background=True)
         port = self._server.transport.sockets[0].getsockname()[1]
         ep = {"host": self.world.cfg.host, "port": port, "framer": self.framer}
