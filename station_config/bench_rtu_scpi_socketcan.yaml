@@ -35,7 +35,7 @@ guess:
 pose_plan:
   omega_x: {start_deg: 0, stop_deg: 90, step_deg: 5}
   omega_z: {start_deg: 0, stop_deg: 350, step_deg: 10}
-  reference: {omega_x_deg: 60, omega_z_deg: 0, every_n_poses: 60, max_drift_px: 0.25}
+  reference: {every_n_poses: 60, max_drift_px: 0.25}
 
 thermal:
   sample_period_s: 10

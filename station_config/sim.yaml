@@ -16,10 +16,12 @@ hardware:
   table:
     name: table
     driver: modbus_tcp
+    sim_device: table_tcp
     settings: {host: 127.0.0.1, port: 0}
   heaters:
     - name: supply1
       driver: scpi
+      sim_device: supply_scpi
       settings: {host: 127.0.0.1, port: 0}
   sensor:
     name: sensor
@@ -46,8 +48,8 @@ pose_plan:  # the paper's plan: 19 x 36 = 684 poses
   omega_x: {start_deg: 0, stop_deg: 90, step_deg: 5}
   omega_z: {start_deg: 0, stop_deg: 350, step_deg: 10}
   order: serpentine
-  holdout_every: 12
-  reference: {omega_x_deg: 60, omega_z_deg: 0, every_n_poses: 60, max_drift_px: 0.25}
+  holdout_every: 11
+  reference: {every_n_poses: 60, max_drift_px: 0.25}
   full_frame_poses: 2
 
 thermal:
@@ -65,7 +67,7 @@ detection:
 
 estimator:
   order: 4
-  offset_form: correct
+  offset_form: printed
   b_z_d1: 10
   loss: linear
 

@@ -51,6 +51,9 @@ class DeviceSection(_Model):
     name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
     driver: str = Field(min_length=1)
     settings: dict[str, Any] = Field(default_factory=dict)
+    #: simulated station only: the ``simulator.devices[].name`` whose endpoint (host/port, or a
+    #: ``socket://`` URL for serial-style settings) replaces the address in ``settings`` at start-up
+    sim_device: str | None = None
 
 
 class HardwareSection(_Model):
@@ -120,8 +123,11 @@ class AxisRange(_Model):
 
 
 class ReferencePose(_Model):
-    omega_x_deg: float = Field(ge=-180, le=180)
-    omega_z_deg: float = Field(ge=-360, le=360)
+    """The pose re-visited during the sweep to detect target drift (also where thermal stability
+    is watched). No angles: the first survey pose (every target comfortably in view)."""
+
+    omega_x_deg: float | None = Field(None, ge=-180, le=180)
+    omega_z_deg: float | None = Field(None, ge=-360, le=360)
     every_n_poses: int = Field(60, ge=1)          # re-visit period during the sweep
     max_drift_px: float = Field(0.25, gt=0)       # spot shift vs. the first visit -> FAIL
 
@@ -132,8 +138,8 @@ class PosePlanSection(_Model):
     omega_x: AxisRange = AxisRange(start_deg=0, stop_deg=90, step_deg=5)
     omega_z: AxisRange = AxisRange(start_deg=0, stop_deg=350, step_deg=10)
     order: Literal["raster", "serpentine"] = "serpentine"   # serpentine: Z reverses each X row
-    holdout_every: int = Field(12, ge=2)          # every n-th pose is held out for verification
-    reference: ReferencePose = ReferencePose(omega_x_deg=60, omega_z_deg=0)
+    holdout_every: int = Field(11, ge=2)          # pose % n == n // 2 is held out (coprime to the Z count)
+    reference: ReferencePose = ReferencePose()
     full_frame_poses: int = Field(2, ge=0)        # read the whole frame on the first n imaged poses
     max_poses: int | None = Field(None, ge=1)     # truncate the plan (tests); None = whole plan
 
@@ -166,12 +172,26 @@ class DetectionSection(_Model):
 
 
 class EstimatorSection(_Model):
+    """Options of ``host.calibration.estimator.calibrate`` (CalibrationOptions)."""
+
     order: int = Field(4, ge=2, le=8)
-    offset_form: Literal["printed", "correct"] = "correct"
+    offset_form: Literal["printed", "correct"] = "printed"
     b_z_d1: float = Field(10.0, gt=0)
-    loss: Literal["linear", "huber", "soft_l1", "cauchy"] = "linear"
+    loss: Literal["linear", "huber", "soft_l1", "cauchy", "arctan"] = "linear"
     f_scale_px: float = Field(1.0, gt=0)
-    max_nfev: int = Field(200, ge=1)
+    outlier_sigma: float = Field(5.0, gt=0)
+    max_nfev: int = Field(500, ge=1)
+    #: refit the rough (prediction) model after this many new fit points during the sweep
+    refit_every_points: int = Field(60, ge=6)
+
+    def options(self):
+        from host.calibration.estimator import CalibrationOptions
+
+        return CalibrationOptions(order=self.order, offset_form=self.offset_form,
+                                  fixed_z1=self.b_z_d1,
+                                  robust_loss=None if self.loss == "linear" else self.loss,
+                                  robust_scale_px=self.f_scale_px, outlier_sigma=self.outlier_sigma,
+                                  max_nfev=self.max_nfev)
 
 
 class Limit(_Model):
@@ -231,7 +251,7 @@ class SafetySection(_Model):
 
 class StationConfig(_Model):
     station: StationSection
-    simulator: dict[str, Any] | None = None
+    simulator: Any = None          # drivers.sim.config.SimConfig (validated in parse_config)
     hardware: HardwareSection
     targets: tuple[TargetSection, ...] = Field(min_length=1)
     guess: GuessSection = GuessSection()
@@ -340,6 +360,26 @@ def _validate_driver_settings(cfg: StationConfig, path: Path, data):
                 _raise_validation(exc, path, data, loc + ("settings",))
 
 
+def _validate_simulator(cfg: StationConfig, path: Path, data) -> StationConfig:
+    """The ``simulator:`` section is the simulator host's own SimConfig (drivers.sim.config)."""
+    from drivers.sim.config import SimConfig
+
+    try:
+        sim = SimConfig.model_validate(cfg.simulator)
+    except ValidationError as exc:
+        _raise_validation(exc, path, data, ("simulator",))
+    names = {d.name for d in sim.devices}
+    for loc, dev in [(("hardware", "table"), cfg.hardware.table),
+                     *[(("hardware", "heaters", i), h) for i, h in enumerate(cfg.hardware.heaters)],
+                     (("hardware", "sensor"), cfg.hardware.sensor)]:
+        if dev.sim_device is not None and dev.sim_device not in names:
+            raise ConfigError(f"no simulated device of that name (simulator.devices: "
+                              f"{sorted(names)})", path=str(path),
+                              field=_key_path(loc + ("sim_device",)), value=dev.sim_device,
+                              line=line_of(data, loc + ("sim_device",)))
+    return cfg.model_copy(update={"simulator": sim})
+
+
 def parse_config(text: str, path: str | Path = "<config>", *, check_drivers: bool = True) -> LoadedConfig:
     path = Path(path)
     data = load_yaml(text, str(path))
@@ -349,6 +389,8 @@ def parse_config(text: str, path: str | Path = "<config>", *, check_drivers: boo
         cfg = StationConfig.model_validate(data)
     except ValidationError as exc:
         _raise_validation(exc, path, data)
+    if cfg.simulator is not None:
+        cfg = _validate_simulator(cfg, path, data)
     if check_drivers:
         _validate_driver_settings(cfg, path, data)
     return LoadedConfig(cfg, path, text, plain(data))

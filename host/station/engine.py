@@ -151,8 +151,10 @@ class Engine:
         """Run the steps; always ends in the safe state and a final record. Returns the outcome.
         Ctrl-C / SIGTERM become ABORTED (not re-raised): the caller sees ``record.outcome``."""
         restore = install_signal_handlers(self.safety, self.emit)
-        wall0 = time.monotonic()
-        virt0 = self.clock.now_s() if self.clock is not None else None
+        # cycle time accumulates over a crash and its resume
+        self._wall0 = time.monotonic() - self.record.cycle_time.get("wall_s", 0.0)
+        self._virt0 = (self.clock.now_s() - self.record.cycle_time.get("virtual_s", 0.0)
+                       if self.clock is not None else None)
         self.emit("run_start", f"run {self.record.run_id}: {self.record.sequence} of unit "
                   f"{self.record.dut_id}", serial=self.record.dut_id, sequence=self.record.sequence)
         try:
@@ -169,7 +171,7 @@ class Engine:
         finally:
             with deferred_interrupts(self.emit) as d:
                 self._final_safe_state()
-                self._finish(wall0, virt0)
+                self._finish()
                 if d.received:
                     self._aborted = True
             restore()
@@ -292,7 +294,18 @@ class Engine:
                                  high=bad.high, units=bad.units, message=rec.message)
         return FailureReason(step=rec.name, message=rec.message or rec.outcome.value)
 
+    def _update_cycle_time(self):
+        if getattr(self, "_wall0", None) is None:
+            return
+        self.record.cycle_time["wall_s"] = round(time.monotonic() - self._wall0, 3)
+        if self._virt0 is not None:
+            try:
+                self.record.cycle_time["virtual_s"] = round(self.clock.now_s() - self._virt0, 3)
+            except Exception:  # noqa: BLE001 - the simulator may be gone; keep the last value
+                pass
+
     def _persist_step(self, rec: StepRecord):
+        self._update_cycle_time()
         if self.run_dir is not None:
             self.run_dir.journal("step_done", step=rec.name, outcome=rec.outcome.value)
             self.run_dir.write_record(self.record)
@@ -311,7 +324,7 @@ class Engine:
         else:
             self.record.summary["safe_state_confirmed"] = True
 
-    def _finish(self, wall0: float, virt0):
+    def _finish(self):
         outs = [s.outcome for s in self.record.steps]
         if self._aborted:
             outs.append(Outcome.ABORTED)
@@ -319,11 +332,7 @@ class Engine:
             outs.append(Outcome.ERROR)
         self.record.outcome = Outcome.combine(outs)
         self.record.end_time = now_iso()
-        self.record.cycle_time["wall_s"] = round(
-            self.record.cycle_time.get("wall_prev_s", 0.0) + time.monotonic() - wall0, 3)
-        if self.clock is not None and virt0 is not None:
-            self.record.cycle_time["virtual_s"] = round(
-                self.record.cycle_time.get("virtual_prev_s", 0.0) + self.clock.now_s() - virt0, 3)
+        self._update_cycle_time()
         if self.run_dir is not None:
             self.run_dir.journal("run_end", outcome=self.record.outcome.value)
             self.run_dir.write_record(self.record)

@@ -40,6 +40,7 @@ _ATTACHMENT_FILES = {
     "thermal": ("thermal.csv", "text/csv"),
     "reference": ("reference.csv", "text/csv"),
     "result": ("result.json", "application/json"),
+    "residuals": ("residuals.csv", "text/csv"),
     "block": ("block.bin", "application/octet-stream"),
     "verification": ("verification.csv", "text/csv"),
 }

@@ -1,0 +1,97 @@
+"""`irhs run`: run a sequence (calibrate, eol, upload) on one unit or a batch of units."""
+NAME = "run"
+HELP = "run a station sequence (calibrate, eol, upload) on one or more units"
+DESCRIPTION = """Run a station sequence on each unit, one after another, and print per-unit
+verdicts and a batch summary. Every run is stored in its own run directory (journal, frames,
+observations, result, record, event log) and in the SQLite results store.
+Exit code: 0 all PASS, 1 any FAIL/ERROR, 2 bad input (config, serials file), 130 aborted."""
+
+
+def add_arguments(parser):
+    parser.add_argument("--config", default="station_config/sim.yaml",
+                        help="station config YAML (default: station_config/sim.yaml)")
+    parser.add_argument("--sequence", required=True, choices=["calibrate", "eol", "upload"])
+    parser.add_argument("--serial", action="append", default=[], metavar="SN",
+                        help="unit serial as scanned/entered (repeat for a batch)")
+    parser.add_argument("--serials", metavar="FILE",
+                        help="file with one serial per line (# comments, blank lines ignored)")
+    parser.add_argument("--operator", required=True, metavar="NAME", help="recorded with every run")
+    parser.add_argument("--resume", metavar="RUN_ID",
+                        help="resume an interrupted run (same config) instead of starting one")
+    parser.add_argument("--result", metavar="RUN_ID",
+                        help="upload sequence: the calibrate run whose result is written to the unit")
+    parser.add_argument("--runs-dir", metavar="DIR",
+                        help="override station.runs_dir (the SQLite store then lives in DIR too)")
+    parser.add_argument("--sim-endpoints", metavar="FILE",
+                        help="attach to running simulators (their ready-line JSON) instead of "
+                             "starting the config's simulator section")
+    parser.add_argument("--quiet", action="store_true", help="only the summary on the terminal")
+
+
+def read_serials(args) -> list[str]:
+    from pathlib import Path
+
+    from host.errors import InputError
+
+    serials = list(args.serial)
+    if args.serials:
+        p = Path(args.serials)
+        try:
+            lines = p.read_text(encoding="utf-8").splitlines()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(f"cannot read the serials file: {exc}", path=str(p)) from None
+        for n, line in enumerate(lines, 1):
+            s = line.split("#", 1)[0].strip()
+            if not s:
+                continue
+            if not s.isprintable() or " " in s or len(s) > 16:
+                raise InputError("not a serial (printable, no spaces, at most 16 characters)",
+                                 path=str(p), line=n, value=s)
+            serials.append(s)
+    for s in serials:
+        if not s or len(s) > 16 or not s.isascii() or not s.isprintable() or " " in s:
+            raise InputError("not a serial (ASCII, printable, no spaces, 1-16 characters)",
+                             field="--serial", value=s)
+    if len(set(serials)) != len(serials):
+        dup = sorted({s for s in serials if serials.count(s) > 1})
+        raise InputError("serial given twice", field="--serial", value=", ".join(dup))
+    return serials
+
+
+def run(args) -> int:
+    import sys
+
+    from host.errors import InputError
+    from host.station.config import load_config
+    from host.station.events import EventLog
+    from host.station.record import Outcome
+    from host.station.runner import Station, read_endpoints, summary_lines
+
+    loaded = load_config(args.config)
+    serials = read_serials(args)
+    if args.resume and serials and len(serials) > 1:
+        raise InputError("--resume continues one run; give at most one --serial", field="--serial")
+    if not args.resume and not serials:
+        raise InputError("give --serial SN (repeatable) or --serials FILE", field="--serial")
+    if args.sequence == "upload" and not args.result and not args.resume:
+        raise InputError("the upload sequence needs --result RUN_ID", field="--result")
+    eps = read_endpoints(args.sim_endpoints) if args.sim_endpoints else None
+    events = EventLog(quiet=args.quiet)
+    state = {"result_run_id": args.result} if args.result else {}
+    with Station(loaded, runs_dir=args.runs_dir, sim_endpoints=eps, events=events) as st:
+        if args.resume:
+            rec = st.run_unit(args.sequence, serials[0] if serials else "", operator=args.operator,
+                              resume=args.resume, state=state)
+            records = [rec]
+            if serials and rec.dut_id != serials[0]:
+                raise InputError("that run is of another unit", field="--serial", value=serials[0])
+        else:
+            _, records = st.run_batch(args.sequence, serials, operator=args.operator, state=state)
+        runs_dir = st.runs_dir
+    print("\n".join(summary_lines(records, runs_dir)))
+    n_pass = sum(r.outcome is Outcome.PASS for r in records)
+    print(f"batch: {n_pass}/{len(records)} PASS")
+    sys.stdout.flush()
+    if any(r.outcome is Outcome.ABORTED for r in records):
+        return 130
+    return 0 if n_pass == len(records) else 1

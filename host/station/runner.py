@@ -1,0 +1,214 @@
+"""The station process: start (or attach to) the simulators, open the hardware, drive the safe
+state before anything else, run a sequence on each unit of a batch, stop everything on exit.
+
+    with Station(loaded_config, ...) as st:
+        records = st.run_batch("calibrate", ["SN1", "SN2"], operator="ana")
+
+Every unit run gets its own run directory and engine; the hardware stays connected across the
+batch and is driven to the safe state between units.
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import secrets
+
+
+from datetime import datetime, timezone
+from pathlib import Path
+
+from drivers.errors import DriverError
+from host.errors import InputError, SafetyError
+from host.station.clock import SimClock, WallClock
+from host.station.engine import Engine, new_record
+from host.station.events import EventLog
+from host.station.hardware import backup_factory, open_hardware
+from host.station.record import Outcome, RunRecord
+from host.station.safety import SafetyController, deferred_interrupts
+from host.station.store import RunDir, Store, new_run_id
+
+SEQUENCES = {"calibrate": "sequences.calibrate", "eol": "sequences.eol", "upload": "sequences.upload"}
+
+
+def sequence_module(name: str):
+    if name not in SEQUENCES:
+        raise InputError(f"unknown sequence (choose from {', '.join(SEQUENCES)})",
+                         field="--sequence", value=name)
+    return importlib.import_module(SEQUENCES[name])
+
+
+def read_endpoints(path: str | Path) -> dict:
+    """A simulator host's ready line (``{"endpoints": {...}, "control": {...}}``) saved as JSON."""
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise InputError("simulator endpoints file not found", path=str(p)) from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise InputError(f"not a JSON endpoints file: {exc}", path=str(p)) from exc
+    if not isinstance(d, dict) or "endpoints" not in d or "control" not in d:
+        raise InputError("needs the keys 'endpoints' and 'control'", path=str(p))
+    return d
+
+
+class Station:
+    """Owns the hardware, the safety controller, the results store and (if simulated) the
+    simulator host for the duration of a batch."""
+
+    def __init__(self, loaded, *, runs_dir: str | None = None, database: str | None = None,
+                 sim_endpoints: dict | None = None, events: EventLog | None = None):
+        self.loaded = loaded
+        self.cfg = loaded.config
+        self.runs_dir = Path(runs_dir or self.cfg.station.runs_dir)
+        self.db_path = Path(database or (Path(runs_dir) / "station.sqlite" if runs_dir
+                                         else self.cfg.station.database))
+        self.events = events or EventLog()
+        self._sim_endpoints = sim_endpoints
+        self.sim = None            # SimHandle when this process started the simulators
+        self.control = None        # simulator control client (simulated station)
+        self.hw = None
+        self.safety = None
+        self.store = None
+        self.clock = WallClock()
+        self.endpoints = None
+
+    # ------------------------------------------------------------------------------ lifecycle
+    def __enter__(self) -> "Station":
+        try:
+            self._start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _start(self):
+        self.runs_dir.mkdir(parents=True, exist_ok=True)
+        self.store = Store(self.db_path)
+        if self._sim_endpoints is not None:
+            from drivers.sim.control import ControlClient
+
+            self.endpoints = self._sim_endpoints["endpoints"]
+            c = self._sim_endpoints["control"]
+            self.control = ControlClient(c["host"], c["port"])
+        elif self.cfg.simulator is not None:
+            from drivers.sim.launcher import start_simulators
+
+            self.events.emit("info", "starting the simulators")
+            self.sim = start_simulators(self.cfg.simulator)
+            self.endpoints, self.control = self.sim.endpoints, self.sim.control
+        if self.control is not None:
+            self.clock = SimClock(self.control)
+        try:
+            self.hw = open_hardware(self.cfg, self.endpoints)
+        except DriverError as exc:
+            raise SafetyError(f"cannot open the hardware: {exc}") from exc
+        th, sf = self.cfg.thermal, self.cfg.safety
+        self.safety = SafetyController(
+            self.hw.table, self.hw.supplies, emit=self.events.emit,
+            max_heater_on_time_s=th.max_heater_on_time_s, heartbeat_timeout_s=sf.heartbeat_timeout_s,
+            period_s=sf.watchdog_period_s, action_timeout_s=sf.teardown_timeout_s,
+            backup=backup_factory(self.cfg, self.endpoints))
+        # the safe state at start-up, before anything else
+        problems = self.safety.safe_state("station start-up")
+        if problems:
+            raise SafetyError("cannot reach the safe state at start-up: " + "; ".join(problems))
+        self.safety.start()
+
+    def close(self) -> None:
+        with deferred_interrupts(self.events.emit):
+            if self.safety is not None:
+                self.safety.safe_state("station shut-down")
+                self.safety.stop()
+                self.safety.close_backup()
+            if self.hw is not None:
+                self.hw.close()
+                self.hw = None
+            if self.store is not None:
+                self.store.close()
+                self.store = None
+            if self.sim is not None:
+                self.sim.stop()
+                self.sim = None
+            elif self.control is not None:
+                self.control.close()
+
+    # ------------------------------------------------------------------------------ runs
+    def run_unit(self, sequence: str, serial: str, *, operator: str, batch_id: str | None = None,
+                 resume: str | None = None, state: dict | None = None) -> RunRecord:
+        """Run one unit (or resume an interrupted run). Returns its final record."""
+        mod = sequence_module(sequence)
+        if resume:
+            rd = RunDir.open(self.runs_dir, resume)
+            rec = rd.load_record()
+            if rec.outcome is not None:
+                raise InputError(f"run already finished ({rec.outcome.value}); nothing to resume",
+                                 field="--resume", value=resume)
+            snap = rd.file("config.yaml").read_text()
+            if snap != self.loaded.text:
+                raise InputError("the run was made with another config (see its config.yaml); "
+                                 "resume with that file", field="--config",
+                                 value=str(self.loaded.path))
+            rec.interrupted_steps.extend(rec.steps)
+            rec.steps = []
+            rec.resumed += 1
+            rec.failure = None
+            rd.rewrite_obs_from_journal()
+            rd.journal("resume", resumed=rec.resumed)
+        else:
+            run_id = new_run_id(serial)
+            rd = RunDir.create(self.runs_dir, run_id, self.loaded.text)
+            rec = new_record(run_id=run_id, serial=serial, station_id=self.cfg.station.station_id,
+                             sequence=sequence, operator=operator, batch_id=batch_id,
+                             config_path=str(self.loaded.path), config_sha256=self.loaded.sha256)
+            rd.write_record(rec)
+        self.events.attach(rd.file("events.jsonl"), rec.run_id)
+        try:
+            eng = Engine(self.cfg, rec, rd, hw=self.hw, safety=self.safety, events=self.events,
+                         store=self.store, clock=self.clock, state=dict(state or {}))
+            eng.run(mod.steps())
+        finally:
+            self.events.detach()
+        return rec
+
+    def run_batch(self, sequence: str, serials: list[str], *, operator: str,
+                  state: dict | None = None) -> tuple[str, list[RunRecord]]:
+        batch_id = "B" + datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ") + "-" + secrets.token_hex(2)
+        self.store.begin_batch(batch_id, self.cfg.station.station_id, operator, sequence,
+                               self.loaded.sha256, len(serials))
+        self.events.emit("batch_start", f"batch {batch_id}: {sequence} of {len(serials)} unit(s)",
+                         batch_id=batch_id)
+        records = []
+        try:
+            for serial in serials:
+                rec = self.run_unit(sequence, serial, operator=operator, batch_id=batch_id,
+                                    state=state)
+                records.append(rec)
+                if rec.outcome is Outcome.ABORTED:
+                    break              # the operator stopped the batch
+        finally:
+            n_pass = sum(r.outcome is Outcome.PASS for r in records)
+            self.store.end_batch(batch_id, n_pass)
+            self.events.emit("batch_end", f"batch {batch_id}: {n_pass}/{len(serials)} PASS",
+                             batch_id=batch_id)
+        return batch_id, records
+
+
+def summary_lines(records: list[RunRecord], runs_dir: Path) -> list[str]:
+    out = [f"{'serial':<14} {'outcome':<8} {'MRE px':>8} {'verify px':>9} {'cycle h':>8}  run / reason"]
+    for r in records:
+        mre = r.summary.get("mre_px")
+        ver = r.summary.get("verify_mre_px")
+        cyc = r.cycle_time.get("virtual_s")
+        reason = f" - {r.failure.step}: {r.failure.message}" if r.failure else ""
+        out.append(f"{r.dut_id:<14} {r.outcome.value:<8} "
+                   f"{(f'{mre:.4f}' if mre is not None else '-'):>8} "
+                   f"{(f'{ver:.4f}' if ver is not None else '-'):>9} "
+                   f"{(f'{cyc / 3600:.2f}' if cyc is not None else '-'):>8}  "
+                   f"{runs_dir / r.run_id}{reason}")
+    return out
+
+
+

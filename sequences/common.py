@@ -1,0 +1,231 @@
+"""Steps and helpers shared by the calibrate, eol and upload sequences.
+
+Hardware only through ``drivers.interfaces`` (``ctx.hw.table``, ``ctx.hw.supplies[name]``,
+``ctx.hw.sensor``); every wait goes through ``ctx.clock`` (the simulators' virtual clock on a
+simulated station), so a run's virtual time is its real-hardware cycle time.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from drivers.interfaces import Window
+from host.calibration.models import EquidistantModel, ScaramuzzaModel
+from host.calibration.simulation import CalibrationGuess, Extrinsics, Observations
+from host.station.engine import Step
+from host.station.plan import RoughModel, visible, window_around
+
+
+# ------------------------------------------------------------------------------------- models
+def guess_of(cfg) -> CalibrationGuess:
+    g = cfg.guess
+    return CalibrationGuess(targets=np.array(g.targets, float), camera_xyz=np.array(g.camera_xyz, float),
+                            alpha_deg=g.alpha_deg, beta_deg=g.beta_deg, phi_deg=g.phi_deg,
+                            u0=g.u0, v0=g.v0, f_mm=g.f_mm, pitch_um=g.pitch_um,
+                            width=g.width, height=g.height)
+
+
+def guess_model(cfg) -> RoughModel:
+    g = cfg.guess
+    cam = EquidistantModel.from_mm(g.u0, g.v0, g.f_mm, g.pitch_um, width=g.width, height=g.height)
+    return RoughModel(cam, np.array(g.targets, float), np.array(g.camera_xyz, float),
+                      g.alpha_deg, g.beta_deg, g.phi_deg, cfg.estimator.offset_form, "guess")
+
+
+def model_of_result(intrinsics: ScaramuzzaModel, ex: Extrinsics, source: str) -> RoughModel:
+    return RoughModel(intrinsics, np.asarray(ex.targets, float), np.asarray(ex.camera_xyz, float),
+                      ex.alpha_deg, ex.beta_deg, ex.phi_deg, ex.offset_form, source)
+
+
+def observations_from_rows(rows) -> Observations:
+    """Observations from (pose, omega_x_deg, omega_z_deg, target 1-based, u, v) rows."""
+    a = np.array(rows, float).reshape(-1, 6)
+    return Observations(a[:, 0].astype(int), a[:, 1], a[:, 2], a[:, 3].astype(int) - 1, a[:, 4:6])
+
+
+# ------------------------------------------------------------------------------------- capture
+def detection_config(cfg, *, gate_px: float | None = None):
+    from host.detection.config import DetectionConfig
+
+    dc = DetectionConfig()
+    if gate_px is not None:
+        dc = dc.replace(gate_px=gate_px)
+    return dc
+
+
+def predicted_windows(model: RoughModel, omega_x_deg, omega_z_deg, size: int, width: int,
+                      height: int, margin_deg: float = 3.0, margin_px: float = 6.0):
+    """Windows around the spots a rough model predicts at a pose: (windows, predicted (K,2) with
+    NaN rows for targets not expected)."""
+    uv, th = model.predict(omega_x_deg, omega_z_deg)
+    vis = visible(uv, th, width, height, margin_deg=margin_deg, margin_px=margin_px)
+    pred = np.where(vis[:, None], uv, np.nan)
+    wins = []
+    for k in np.flatnonzero(vis):
+        c0, r0, w, h = window_around(uv[k, 0], uv[k, 1], size, width, height)
+        wins.append(Window(c0, r0, w, h))
+    return wins, pred
+
+
+def detect_frame(frame, cfg, predicted=None, gate_px: float | None = None):
+    """Run the configured detector on a captured Frame (full frame or windows)."""
+    from host.detection.detect import detect, detect_windows
+
+    dc = detection_config(cfg, gate_px=gate_px)
+    method = cfg.detection.method
+    if frame.pixels is not None:
+        return detect(np.asarray(frame.pixels), method, predicted=predicted, config=dc)
+    return detect_windows([np.asarray(p) for p in frame.window_pixels], frame.windows, method,
+                          predicted=predicted, config=dc)
+
+
+# ------------------------------------------------------------------------------------- steps
+def step_identify(ctx):
+    """Read the unit's serial over CAN; it must equal the scanned/entered serial."""
+    ident = ctx.hw.sensor.identify()
+    ctx.record.unit.serial_read = ident.serial
+    ctx.record.unit.software_version = ident.software_version
+    ok = ident.serial == ctx.record.dut_id
+    ctx.measure("serial_match", 1.0 if ok else 0.0, units="bool", low=1.0,
+                description=f"entered {ctx.record.dut_id!r}, unit reports {ident.serial!r}")
+    if not ok:
+        ctx.fail(f"wrong unit: the serial entered is {ctx.record.dut_id!r} but the unit reports "
+                 f"{ident.serial!r}", "serial_match")
+
+
+def step_safe_state(ctx):
+    problems = ctx.safety.safe_state("sequence start")
+    if problems:
+        from host.errors import SafetyError
+
+        raise SafetyError("cannot confirm the safe state: " + "; ".join(problems))
+
+
+def step_home(ctx):
+    t = ctx.hw.table
+    t.reset_faults()
+    t.home(ctx.cfg.safety.home_timeout_s)
+    st = t.status()
+    if not st.homed or st.faulted:
+        from host.errors import SafetyError
+
+        raise SafetyError(f"table not homed after home(): {st}")
+
+
+def step_heaters_on(ctx):
+    """Protection first (OVP/OCP set and read back), then setpoints, then outputs on."""
+    for t in ctx.cfg.targets:
+        sup = ctx.hw.supplies[t.supply]
+        sup.clear_trip(t.channel)
+        sup.set_protection(t.channel, t.ovp_v, t.ocp_a)
+        sup.set_output(t.channel, t.voltage_v, t.current_limit_a)
+        r = sup.read(t.channel)
+        if abs(r.ovp_v - t.ovp_v) > 0.05 * t.ovp_v or abs(r.ocp_a - t.ocp_a) > 0.05 * t.ocp_a:
+            ctx.fail(f"target {t.target}: protection readback OVP {r.ovp_v} V / OCP {r.ocp_a} A "
+                     f"differs from the set {t.ovp_v} V / {t.ocp_a} A")
+    ctx.safety.heaters_on()
+    for t in ctx.cfg.targets:
+        ctx.hw.supplies[t.supply].output_on(t.channel)
+    for t in ctx.cfg.targets:
+        r = ctx.hw.supplies[t.supply].read(t.channel)
+        if r.tripped:
+            ctx.fail(f"target {t.target} ({t.supply} ch{t.channel}): protection tripped "
+                     f"({r.tripped}) at switch-on")
+
+
+def step_heaters_off(ctx):
+    problems = ctx.safety.safe_state("heaters off")
+    if problems:
+        from host.errors import SafetyError
+
+        raise SafetyError("heaters off not confirmed: " + "; ".join(problems))
+
+
+def thermal_stability(ctx, ref_pose, model: RoughModel):
+    """Wait until every heater's power and every spot's intensity is steady over the window.
+
+    Samples every ``thermal.sample_period_s`` (station clock): each channel's V, I, P and the
+    spot sums at the reference pose (windows around the predicted spots, recentred on the spots
+    once found). Stable: over the last ``window_s``, (max - min) / mean <= the relative limits
+    for every heater and every spot. Timeout -> FAIL naming the heater(s) that did not settle.
+    Returns the reference detections {target: (u, v)} of the last sample."""
+    th = ctx.cfg.thermal
+    W, H = ctx.cfg.guess.width, ctx.cfg.guess.height
+    table, sensor = ctx.hw.table, ctx.hw.sensor
+    table.move_to(ref_pose[0], ref_pose[1])
+    table.wait_in_position(ctx.cfg.safety.move_timeout_s)
+    wins, pred = predicted_windows(model, ref_pose[0], ref_pose[1], 48, W, H)
+    found: dict[int, tuple] = {}
+    samples = []   # (t, {target: power}, {target: intensity})
+    t0 = ctx.clock.now_s()
+    n_needed = int(np.ceil(th.window_s / th.sample_period_s)) + 1
+    targets = [t.target for t in ctx.cfg.targets]
+    rows = []
+    while True:
+        t = ctx.clock.now_s() - t0
+        power, inten = {}, {}
+        for tg in ctx.cfg.targets:
+            r = ctx.hw.supplies[tg.supply].read(tg.channel)
+            if r.tripped:
+                ctx.fail(f"heater of target {tg.target} ({tg.supply} ch{tg.channel}) tripped "
+                         f"({r.tripped}) while stabilising")
+            power[tg.target] = r.power_w
+            rows.append([round(t, 3), tg.target, tg.supply, tg.channel, r.voltage_v, r.current_a,
+                         r.power_w, ""])
+        if found:
+            wins = [Window(*window_around(u, v, ctx.cfg.detection.window_px, W, H))
+                    for (u, v) in found.values()]
+            pred = np.full((len(targets), 2), np.nan)
+            for k, (u, v) in found.items():
+                pred[k - 1] = (u, v)
+        frame = sensor.capture(wins)
+        res = detect_frame(frame, ctx.cfg, predicted=pred, gate_px=None if found else 30.0)
+        for k, sp in res.matched().items():
+            found[k] = (sp.u, sp.v)
+            inten[k] = sp.sum
+        for r in rows[-len(targets):]:
+            r[7] = inten.get(r[1], "")
+        ctx.run_dir.append_csv("thermal.csv", ["time_s", "target", "supply", "channel", "voltage_v",
+                                               "current_a", "power_w", "intensity"],
+                               rows[-len(targets):])
+        samples.append((t, power, inten))
+        ctx.progress("thermal", min(len(samples), n_needed), n_needed,
+                     f"t={t:.0f}s")
+        unstable = _unstable(samples, targets, th)
+        if unstable is not None and not unstable:
+            ctx.step.data.update(stable_after_s=round(t, 1), n_samples=len(samples))
+            for k in targets:
+                ctx.measure(f"thermal.power_w.T{k}", power[k], units="W", low=th.min_power_w)
+            ctx.measure("thermal.stable_time_s", t, units="s", high=th.timeout_s)
+            return found
+        if t >= th.timeout_s:
+            names = sorted(unstable or targets)
+            desc = ", ".join(f"target {k} ({ctx.cfg.target_heater(k).supply} "
+                             f"ch{ctx.cfg.target_heater(k).channel})" for k in names)
+            ctx.step.data.update(unstable_heaters=names, n_samples=len(samples))
+            ctx.measure("thermal.stable_time_s", None, units="s", high=th.timeout_s,
+                        description=f"not stable: {desc}")
+            ctx.fail(f"thermal stability not reached within {th.timeout_s:g} s: {desc} "
+                     f"did not settle", "thermal.stable_time_s")
+        ctx.clock.sleep(th.sample_period_s)
+
+
+def _unstable(samples, targets, th):
+    """None if the window is not full yet, else the list of targets not (yet) stable."""
+    if not samples or samples[-1][0] - samples[0][0] < th.window_s:
+        return None
+    t_end = samples[-1][0]
+    win = [s for s in samples if s[0] >= t_end - th.window_s - 1e-9]
+    bad = []
+    for k in targets:
+        p = np.array([s[1][k] for s in win])
+        i = np.array([s[2].get(k, np.nan) for s in win])
+        if p.mean() < th.min_power_w or (p.max() - p.min()) / max(p.mean(), 1e-9) > th.max_power_change_rel:
+            bad.append(k)
+        elif not np.isfinite(i).all() or (i.max() - i.min()) / max(abs(i.mean()), 1e-9) > th.max_intensity_change_rel:
+            bad.append(k)
+    return bad
+
+
+def safe_end_step() -> Step:
+    return Step("heaters_off", step_heaters_off, always=True,
+                description="heaters off, table stopped (always runs)")

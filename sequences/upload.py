@@ -1,0 +1,132 @@
+"""The ``upload`` sequence: write a stored calibration result to a unit, refusing a result made
+for another serial; and the upload procedure the calibrate sequence uses too.
+
+Upload procedure: programming session -> unlock (SecurityAccess) -> write the staged block ->
+read it back and compare byte for byte -> commit -> read the active block back and compare ->
+default session. If anything fails after the write, the unit's parameter state is read and the
+record says which block is active (the old one or the new one)."""
+from __future__ import annotations
+
+import hashlib
+import time
+
+
+
+from host.errors import InputError
+from host.station.engine import Step
+from host.station.record import UploadInfo, now_iso
+from sequences import common
+
+NAME = "upload"
+
+
+def block_for_result(ctx, res_or_model, mre_px: float | None = None) -> bytes:
+    """Encode the parameter block for this unit from a CalibrationResult (or a model + MRE)."""
+    from host import __version__
+    from host import paramblock
+
+    model = getattr(res_or_model, "intrinsics", res_or_model)
+    mre = float(getattr(res_or_model, "mre_px", mre_px if mre_px is not None else 0.0))
+    meta = paramblock.CalibrationMeta(calib_time_unix_s=int(time.time()),
+                                      station_id=ctx.record.station_id[:16],
+                                      run_id=ctx.record.run_id[:32], mre_px=mre,
+                                      station_sw_version=__version__[:16])
+    return paramblock.encode(ctx.record.dut_id, model, meta)
+
+
+def _active_is(ctx, block: bytes) -> str:
+    """'new', 'old' or 'unknown': which block the unit has active now."""
+    try:
+        active = bytes(ctx.hw.sensor.read_active_block())
+    except Exception:  # noqa: BLE001 - best effort, reported as unknown
+        return "unknown"
+    return "new" if active == block else "old"
+
+
+def upload_block(ctx, block: bytes, *, result_run_id: str | None) -> UploadInfo:
+    from host import paramblock
+
+    sensor = ctx.hw.sensor
+    ctx.run_dir.write_bytes("block.bin", block)
+    crc = paramblock.decode(block).crc32
+    ctx.step.data.update(block_crc32=crc, block_bytes=len(block))
+    try:
+        sensor.enter_session("programming")
+        sensor.unlock()
+        sensor.write_staged_block(block)
+        readback = bytes(sensor.read_staged_block())
+        equal = readback == block
+        ctx.measure("upload.readback_equal", 1.0 if equal else 0.0, units="bool", low=1.0,
+                    description=f"staged block read back: {len(readback)} bytes")
+        if not equal:
+            ctx.fail("the staged block read back differs from the block written: not committed",
+                     "upload.readback_equal")
+        state = sensor.commit_staged_block()
+        active = bytes(sensor.read_active_block())
+        ctx.measure("upload.active_equal", 1.0 if active == block else 0.0, units="bool", low=1.0,
+                    description=f"active slot {state.active_slot}, sequence {state.active_sequence}")
+        if active != block:
+            ctx.fail("after commit the unit's active block is not the uploaded one",
+                     "upload.active_equal")
+    except BaseException:
+        ctx.step.data["active_block_after_failure"] = _active_is(ctx, block)
+        raise
+    finally:
+        try:
+            sensor.enter_session("default")
+        except Exception:  # noqa: BLE001 - the unit may be resetting; the next step re-identifies
+            pass
+    up = UploadInfo(block_sha256=hashlib.sha256(block).hexdigest(), block_crc32=crc,
+                    block_bytes=len(block), slot=state.active_slot, sequence=state.active_sequence,
+                    readback_equal=True, committed=True, time=now_iso(),
+                    result_run_id=result_run_id)
+    ctx.record.upload = up
+    if ctx.engine.store is not None:
+        ctx.engine.store.add_upload(ctx.record.dut_id, ctx.record.run_id,
+                                    ctx.state.get("coefficient_set_id"), up, ctx.record.station_id,
+                                    ctx.record.operator)
+    return up
+
+
+# ------------------------------------------------------------------------------ the sequence
+def steps() -> list[Step]:
+    return [
+        Step("identify", common.step_identify),
+        Step("load_result", step_load_result),
+        Step("upload", step_upload),
+        common.safe_end_step(),
+    ]
+
+
+def step_load_result(ctx):
+    """The result of the run named by ``--result RUN_ID``; refused if made for another serial."""
+    from host.calibration.obsio import parse_result_json
+
+    run_id = ctx.state.get("result_run_id")
+    store = ctx.engine.store
+    if not run_id:
+        raise InputError("the upload sequence needs --result RUN_ID (a calibrate run)",
+                         field="--result")
+    row = store.coefficient_set(run_id) if store is not None else None
+    if row is None:
+        raise InputError("no stored calibration result for that run", field="--result",
+                         value=run_id)
+    if row["serial"] != ctx.record.dut_id:
+        ctx.measure("result_serial_match", 0.0, units="bool", low=1.0,
+                    description=f"result made for {row['serial']!r}")
+        ctx.fail(f"refused: result {run_id} was made for unit {row['serial']!r}, "
+                 f"not {ctx.record.dut_id!r}", "result_serial_match")
+    ctx.measure("result_serial_match", 1.0, units="bool", low=1.0)
+    model, _ = parse_result_json(row["result_json"], f"run {run_id} result.json")
+    ctx.state["upload_model"] = model
+    ctx.state["upload_mre"] = float(row["mre_px"] or 0.0)
+    ctx.state["coefficient_set_id"] = row["id"]
+    ctx.run_dir.write_text("result.json", row["result_json"])
+
+
+def step_upload(ctx):
+    block = block_for_result(ctx, ctx.state["upload_model"], ctx.state["upload_mre"])
+    upload_block(ctx, block, result_run_id=ctx.state.get("result_run_id"))
+
+
+
