@@ -1,0 +1,647 @@
+/* The unit: init/boot, the UDS service (PROTOCOL.md sections 4-6) and the periodic CAN frames. */
+#include "irhs_fw.h"
+#include "internal.h"
+#include "le.h"
+
+#include <math.h>
+#include <string.h>
+
+#define SES_DEFAULT 0x01u
+#define SES_PROG 0x02u
+#define SES_EXT 0x03u
+#define SPRMIB 0x80u
+
+#define RID_COMMIT 0x0201u
+#define RID_CAM2WORLD 0x0202u
+#define RID_WORLD2CAM 0x0203u
+#define RID_CAPTURE 0x0204u
+
+size_t irhs_ctx_size(void) { return sizeof(irhs_ctx_t); }
+
+static uint32_t now_ms(const irhs_ctx_t *ctx)
+{
+    return ctx->ops.clock_ms != NULL ? ctx->ops.clock_ms(ctx->ops.user) : 0u;
+}
+
+static int rand_bytes(irhs_ctx_t *ctx, uint8_t *buf, uint32_t n)
+{
+    uint32_t i;
+    if (ctx->ops.random != NULL)
+        return ctx->ops.random(ctx->ops.user, buf, n) == 0 ? 0 : -1;
+    for (i = 0; i < n; i++) { /* xorshift64*: simulators only */
+        uint64_t x = ctx->rng_state;
+        x ^= x >> 12;
+        x ^= x << 25;
+        x ^= x >> 27;
+        ctx->rng_state = x;
+        buf[i] = (uint8_t)((x * 0x2545F4914F6CDD1DULL) >> 56);
+    }
+    return 0;
+}
+
+static void set_session(irhs_ctx_t *ctx, uint8_t s)
+{
+    if (ctx->session == SES_PROG && s != SES_PROG)
+        ctx->staged_len = 0;
+    ctx->session = s;
+    ctx->unlocked = 0;
+    ctx->seed_pending = 0;
+    ctx->xfer_active = 0;
+}
+
+static int serial_ok(const char *f)
+{
+    size_t i = 0;
+    while (i < IRHS_SERIAL_LEN && f[i] != '\0') {
+        if ((unsigned char)f[i] < 0x20u || (unsigned char)f[i] > 0x7Eu)
+            return 0;
+        i++;
+    }
+    if (i == 0)
+        return 0;
+    for (; i < IRHS_SERIAL_LEN; i++)
+        if (f[i] != '\0')
+            return 0;
+    return 1;
+}
+
+int irhs_init(irhs_ctx_t *ctx, const irhs_config_t *cfg, const irhs_ops_t *ops)
+{
+    if (ctx == NULL || cfg == NULL || ops == NULL || ops->flash_read == NULL ||
+        ops->flash_prog == NULL || ops->flash_erase == NULL || ops->flash_sync == NULL ||
+        cfg->width_px == 0 || cfg->height_px == 0 || cfg->sector_size < 256u ||
+        cfg->sector_size > 65536u || !serial_ok(cfg->serial))
+        return IRHS_ERR_ARG;
+    memset(ctx, 0, sizeof *ctx);
+    ctx->cfg = *cfg;
+    ctx->ops = *ops;
+    ctx->rng_state = ((uint64_t)cfg->rng_seed << 1) ^ 0x9E3779B97F4A7C15ULL;
+    irhs_boot(ctx);
+    return IRHS_OK;
+}
+
+void irhs_boot(irhs_ctx_t *ctx)
+{
+    ctx->session = SES_DEFAULT;
+    ctx->unlocked = 0;
+    ctx->seed_pending = 0;
+    ctx->failed_attempts = 0;
+    ctx->lockout = 0;
+    ctx->staged_len = 0;
+    ctx->have_frame = 0;
+    ctx->xfer_active = 0;
+    ctx->frames_captured = 0;
+    ctx->frame_id = 0;
+    ctx->last_commit = IRHS_R_OK;
+    ctx->commits = 0;
+    ctx->hb_counter = 0;
+    ctx->boot_ms = now_ms(ctx);
+    ctx->last_req_ms = ctx->boot_ms;
+    irhs_store_scan(ctx);
+}
+
+const irhs_model_t *irhs_active_model(const irhs_ctx_t *ctx)
+{
+    return ctx->active_slot >= 0 ? &ctx->model : NULL;
+}
+
+static void update_lockout(irhs_ctx_t *ctx, uint32_t now)
+{
+    if (ctx->lockout && ctx->ops.clock_ms != NULL &&
+        (uint32_t)(now - ctx->lockout_start_ms) >= IRHS_LOCKOUT_MS) {
+        ctx->lockout = 0;
+        ctx->failed_attempts = 0;
+    }
+}
+
+/* S3 session timeout and the end of the lockout delay. */
+static void tick(irhs_ctx_t *ctx, uint32_t now)
+{
+    if (ctx->session != SES_DEFAULT && ctx->ops.clock_ms != NULL &&
+        (uint32_t)(now - ctx->last_req_ms) > IRHS_S3_TIMEOUT_MS)
+        set_session(ctx, SES_DEFAULT);
+    update_lockout(ctx, now);
+}
+
+/* ---------------------------------------------------------------- response helpers */
+static size_t nrc(irhs_ctx_t *ctx, uint8_t sid, uint8_t code)
+{
+    ctx->out[0] = 0x7F;
+    ctx->out[1] = sid;
+    ctx->out[2] = code;
+    return 3;
+}
+
+/* ---------------------------------------------------------------- DIDs */
+/* Writes the DID record at dst (room bytes free). Returns its length, or -NRC. */
+static long did_read(irhs_ctx_t *ctx, uint16_t did, uint8_t *dst, size_t room)
+{
+    uint32_t now = now_ms(ctx);
+    size_t n;
+    switch (did) {
+    case 0xF18C:
+        n = IRHS_SERIAL_LEN;
+        if (room < n)
+            return -IRHS_NRC_RTL;
+        memcpy(dst, ctx->cfg.serial, n);
+        return (long)n;
+    case 0xF195:
+        n = 16;
+        if (room < n)
+            return -IRHS_NRC_RTL;
+        memset(dst, 0, n);
+        memcpy(dst, IRHS_FW_VERSION, sizeof IRHS_FW_VERSION - 1u);
+        return (long)n;
+    case 0xFD00:
+        if (ctx->active_slot < 0)
+            return -IRHS_NRC_CNC;
+        if (room < ctx->active_len)
+            return -IRHS_NRC_RTL;
+        memcpy(dst, ctx->active_raw, ctx->active_len);
+        return (long)ctx->active_len;
+    case 0xFD01:
+        if (ctx->staged_len == 0)
+            return -IRHS_NRC_CNC;
+        if (room < ctx->staged_len)
+            return -IRHS_NRC_RTL;
+        memcpy(dst, ctx->staged, ctx->staged_len);
+        return (long)ctx->staged_len;
+    case 0xFD02:
+        if (room < 24u)
+            return -IRHS_NRC_RTL;
+        dst[0] = ctx->active_slot >= 0 ? 1u : 0u;
+        dst[1] = (uint8_t)(ctx->active_slot + 1);
+        put_u32(dst + 2, ctx->active_slot >= 0 ? ctx->slot[ctx->active_slot].seq : 0u);
+        put_u32(dst + 6, ctx->active_slot >= 0 ? ctx->active.crc32 : 0u);
+        dst[10] = ctx->slot[0].state;
+        dst[11] = ctx->slot[1].state;
+        put_u32(dst + 12, ctx->slot[0].state == IRHS_SLOT_VALID ? ctx->slot[0].seq : 0u);
+        put_u32(dst + 16, ctx->slot[1].state == IRHS_SLOT_VALID ? ctx->slot[1].seq : 0u);
+        put_u16(dst + 20, ctx->staged_len);
+        dst[22] = ctx->last_commit;
+        dst[23] = ctx->commits;
+        return 24;
+    case 0xFD03:
+        if (room < 20u)
+            return -IRHS_NRC_RTL;
+        dst[0] = ctx->session;
+        dst[1] = ctx->unlocked;
+        dst[2] = ctx->failed_attempts;
+        dst[3] = (uint8_t)((ctx->lockout ? 1u : 0u) | (ctx->xfer_active ? 2u : 0u) |
+                           (ctx->have_frame ? 4u : 0u));
+        put_u32(dst + 4, ctx->lockout ? IRHS_LOCKOUT_MS - (uint32_t)(now - ctx->lockout_start_ms) : 0u);
+        put_u32(dst + 8, now - ctx->boot_ms);
+        put_u32(dst + 12, ctx->frames_captured);
+        put_u32(dst + 16, ctx->frame_id);
+        return 20;
+    case 0xFD04:
+        if (room < 10u)
+            return -IRHS_NRC_RTL;
+        put_u16(dst, ctx->cfg.width_px);
+        put_u16(dst + 2, ctx->cfg.height_px);
+        put_u16(dst + 4, IRHS_MAX_POINTS);
+        put_u16(dst + 6, IRHS_MAX_WINDOWS);
+        put_u16(dst + 8, IRHS_BLOCK_MAX);
+        return 10;
+    default:
+        return -IRHS_NRC_ROOR;
+    }
+}
+
+static int did_known(uint16_t did)
+{
+    return did == 0xF18C || did == 0xF195 || (did >= 0xFD00 && did <= 0xFD04);
+}
+
+static size_t svc_rdbi(irhs_ctx_t *ctx, const uint8_t *req, size_t len, size_t cap)
+{
+    size_t n, i, pos = 1;
+    if (len < 3 || (len - 1u) % 2u != 0 || (len - 1u) / 2u > IRHS_MAX_DIDS)
+        return nrc(ctx, 0x22, IRHS_NRC_IMLOIF);
+    n = (len - 1u) / 2u;
+    for (i = 0; i < n; i++)
+        if (!did_known(get_be16(req + 1 + 2 * i)))
+            return nrc(ctx, 0x22, IRHS_NRC_ROOR);
+    if (cap > IRHS_MAX_PDU)
+        cap = IRHS_MAX_PDU;
+    ctx->out[0] = 0x62;
+    for (i = 0; i < n; i++) {
+        uint16_t did = get_be16(req + 1 + 2 * i);
+        long r;
+        if (cap < pos + 2u)
+            return nrc(ctx, 0x22, IRHS_NRC_RTL);
+        put_be16(ctx->out + pos, did);
+        r = did_read(ctx, did, ctx->out + pos + 2, cap - pos - 2u);
+        if (r < 0)
+            return nrc(ctx, 0x22, (uint8_t)(-r));
+        pos += 2u + (size_t)r;
+    }
+    return pos;
+}
+
+static size_t svc_wdbi(irhs_ctx_t *ctx, const uint8_t *req, size_t len)
+{
+    if (ctx->session != SES_PROG)
+        return nrc(ctx, 0x2E, IRHS_NRC_SNSIAS);
+    if (len < 4 || len - 3u > IRHS_BLOCK_MAX)
+        return nrc(ctx, 0x2E, IRHS_NRC_IMLOIF);
+    if (get_be16(req + 1) != 0xFD01)
+        return nrc(ctx, 0x2E, IRHS_NRC_ROOR);
+    if (!ctx->unlocked)
+        return nrc(ctx, 0x2E, IRHS_NRC_SAD);
+    memcpy(ctx->staged, req + 3, len - 3u);
+    ctx->staged_len = (uint16_t)(len - 3u);
+    ctx->out[0] = 0x6E;
+    ctx->out[1] = 0xFD;
+    ctx->out[2] = 0x01;
+    return 3;
+}
+
+/* ---------------------------------------------------------------- session, reset, security */
+static size_t svc_dsc(irhs_ctx_t *ctx, const uint8_t *req, size_t len)
+{
+    uint8_t sf;
+    if (len < 2)
+        return nrc(ctx, 0x10, IRHS_NRC_IMLOIF);
+    sf = req[1] & 0x7Fu;
+    if (sf != SES_DEFAULT && sf != SES_PROG && sf != SES_EXT)
+        return nrc(ctx, 0x10, IRHS_NRC_SFNS);
+    if (len != 2)
+        return nrc(ctx, 0x10, IRHS_NRC_IMLOIF);
+    set_session(ctx, sf);
+    ctx->out[0] = 0x50;
+    ctx->out[1] = sf;
+    ctx->out[2] = 0x00;
+    ctx->out[3] = 0x32;
+    ctx->out[4] = 0x01;
+    ctx->out[5] = 0xF4;
+    return (req[1] & SPRMIB) ? 0u : 6u;
+}
+
+static size_t svc_reset(irhs_ctx_t *ctx, const uint8_t *req, size_t len)
+{
+    uint8_t sf;
+    if (len < 2)
+        return nrc(ctx, 0x11, IRHS_NRC_IMLOIF);
+    sf = req[1] & 0x7Fu;
+    if (sf != 0x01 && sf != 0x03)
+        return nrc(ctx, 0x11, IRHS_NRC_SFNS);
+    if (len != 2)
+        return nrc(ctx, 0x11, IRHS_NRC_IMLOIF);
+    ctx->out[0] = 0x51;
+    ctx->out[1] = sf;
+    irhs_boot(ctx);
+    return (req[1] & SPRMIB) ? 0u : 2u;
+}
+
+static size_t svc_tester_present(irhs_ctx_t *ctx, const uint8_t *req, size_t len)
+{
+    if (len < 2)
+        return nrc(ctx, 0x3E, IRHS_NRC_IMLOIF);
+    if ((req[1] & 0x7Fu) != 0)
+        return nrc(ctx, 0x3E, IRHS_NRC_SFNS);
+    if (len != 2)
+        return nrc(ctx, 0x3E, IRHS_NRC_IMLOIF);
+    ctx->out[0] = 0x7E;
+    ctx->out[1] = 0x00;
+    return (req[1] & SPRMIB) ? 0u : 2u;
+}
+
+static size_t svc_security(irhs_ctx_t *ctx, const uint8_t *req, size_t len, uint32_t now)
+{
+    uint8_t key[IRHS_KEY_LEN], diff = 0;
+    size_t i;
+    if (ctx->session == SES_DEFAULT)
+        return nrc(ctx, 0x27, IRHS_NRC_SNSIAS);
+    if (len < 2)
+        return nrc(ctx, 0x27, IRHS_NRC_IMLOIF);
+    if (req[1] == 0x01) {
+        if (len != 2)
+            return nrc(ctx, 0x27, IRHS_NRC_IMLOIF);
+        if (ctx->lockout)
+            return nrc(ctx, 0x27, IRHS_NRC_RTDNE);
+        ctx->out[0] = 0x67;
+        ctx->out[1] = 0x01;
+        if (ctx->unlocked) {
+            memset(ctx->out + 2, 0, IRHS_SEED_LEN);
+        } else {
+            if (rand_bytes(ctx, ctx->seed, IRHS_SEED_LEN) != 0)
+                return nrc(ctx, 0x27, IRHS_NRC_CNC);
+            memcpy(ctx->out + 2, ctx->seed, IRHS_SEED_LEN);
+            ctx->seed_pending = 1;
+        }
+        return 2u + IRHS_SEED_LEN;
+    }
+    if (req[1] == 0x02) {
+        if (len != 2u + IRHS_KEY_LEN)
+            return nrc(ctx, 0x27, IRHS_NRC_IMLOIF);
+        if (!ctx->seed_pending)
+            return nrc(ctx, 0x27, IRHS_NRC_RSE);
+        ctx->seed_pending = 0;
+        irhs_hmac_sha256(ctx->cfg.secret, IRHS_SECRET_LEN, ctx->seed, IRHS_SEED_LEN, key);
+        for (i = 0; i < IRHS_KEY_LEN; i++)
+            diff |= (uint8_t)(key[i] ^ req[2 + i]);
+        if (diff == 0) {
+            ctx->unlocked = 1;
+            ctx->failed_attempts = 0;
+            ctx->out[0] = 0x67;
+            ctx->out[1] = 0x02;
+            return 2;
+        }
+        ctx->failed_attempts++;
+        if (ctx->failed_attempts >= IRHS_MAX_ATTEMPTS) {
+            ctx->lockout = 1;
+            ctx->lockout_start_ms = now;
+            return nrc(ctx, 0x27, IRHS_NRC_ENOA);
+        }
+        return nrc(ctx, 0x27, IRHS_NRC_IK);
+    }
+    return nrc(ctx, 0x27, IRHS_NRC_SFNS);
+}
+
+/* ---------------------------------------------------------------- routines */
+static size_t rc_head(irhs_ctx_t *ctx, uint16_t rid)
+{
+    ctx->out[0] = 0x71;
+    ctx->out[1] = 0x01;
+    put_be16(ctx->out + 2, rid);
+    return 4;
+}
+
+static size_t rid_commit(irhs_ctx_t *ctx, size_t len)
+{
+    int r;
+    size_t pos;
+    if (len != 4)
+        return nrc(ctx, 0x31, IRHS_NRC_IMLOIF);
+    if (ctx->session != SES_PROG)
+        return nrc(ctx, 0x31, IRHS_NRC_CNC);
+    if (!ctx->unlocked)
+        return nrc(ctx, 0x31, IRHS_NRC_SAD);
+    r = irhs_store_commit(ctx);
+    if (r == IRHS_R_NO_STAGED)
+        return nrc(ctx, 0x31, IRHS_NRC_RSE);
+    if (r >= IRHS_R_FLASH_ERASE)
+        return nrc(ctx, 0x31, IRHS_NRC_GPF);
+    if (r != IRHS_R_OK)
+        return nrc(ctx, 0x31, IRHS_NRC_ROOR);
+    pos = rc_head(ctx, RID_COMMIT);
+    ctx->out[pos++] = 0;
+    ctx->out[pos++] = (uint8_t)(ctx->active_slot + 1);
+    put_u32(ctx->out + pos, ctx->slot[ctx->active_slot].seq);
+    put_u32(ctx->out + pos + 4, ctx->active.crc32);
+    return pos + 8u;
+}
+
+static size_t rid_points(irhs_ctx_t *ctx, const uint8_t *req, size_t len, uint16_t rid)
+{
+    size_t n, i, in_sz = rid == RID_CAM2WORLD ? 16u : 24u, pos;
+    const uint8_t *p = req + 5;
+    if (len < 5)
+        return nrc(ctx, 0x31, IRHS_NRC_IMLOIF);
+    n = req[4];
+    if (n < 1 || n > IRHS_MAX_POINTS)
+        return nrc(ctx, 0x31, IRHS_NRC_ROOR);
+    if (len != 5u + in_sz * n)
+        return nrc(ctx, 0x31, IRHS_NRC_IMLOIF);
+    if (ctx->active_slot < 0)
+        return nrc(ctx, 0x31, IRHS_NRC_CNC);
+    pos = rc_head(ctx, rid);
+    ctx->out[pos++] = (uint8_t)n;
+    for (i = 0; i < n; i++, p += in_sz) {
+        if (rid == RID_CAM2WORLD) {
+            irhs_real xyz[3];
+            irhs_cam2world(&ctx->model, (irhs_real)get_f64(p), (irhs_real)get_f64(p + 8), xyz);
+            put_f64(ctx->out + pos, (double)xyz[0]);
+            put_f64(ctx->out + pos + 8, (double)xyz[1]);
+            put_f64(ctx->out + pos + 16, (double)xyz[2]);
+            pos += 24;
+        } else {
+            irhs_real xyz[3], uv[2];
+            xyz[0] = (irhs_real)get_f64(p);
+            xyz[1] = (irhs_real)get_f64(p + 8);
+            xyz[2] = (irhs_real)get_f64(p + 16);
+            (void)irhs_world2cam(&ctx->model, xyz, uv);
+            put_f64(ctx->out + pos, (double)uv[0]);
+            put_f64(ctx->out + pos + 8, (double)uv[1]);
+            pos += 16;
+        }
+    }
+    return pos;
+}
+
+static size_t rid_capture(irhs_ctx_t *ctx, const uint8_t *req, size_t len)
+{
+    size_t nw, i, pos;
+    uint32_t total = 0, ts = 0;
+    irhs_window_t win[IRHS_MAX_WINDOWS];
+    if (len < 5)
+        return nrc(ctx, 0x31, IRHS_NRC_IMLOIF);
+    nw = req[4];
+    if (nw > IRHS_MAX_WINDOWS)
+        return nrc(ctx, 0x31, IRHS_NRC_ROOR);
+    if (len != 5u + 8u * nw)
+        return nrc(ctx, 0x31, IRHS_NRC_IMLOIF);
+    if (ctx->session == SES_DEFAULT || ctx->xfer_active)
+        return nrc(ctx, 0x31, IRHS_NRC_CNC);
+    if (nw == 0) {
+        win[0].col0 = 0;
+        win[0].row0 = 0;
+        win[0].width = ctx->cfg.width_px;
+        win[0].height = ctx->cfg.height_px;
+    }
+    for (i = 0; i < nw; i++) {
+        const uint8_t *p = req + 5 + 8 * i;
+        win[i].col0 = get_u16(p);
+        win[i].row0 = get_u16(p + 2);
+        win[i].width = get_u16(p + 4);
+        win[i].height = get_u16(p + 6);
+        if (win[i].width == 0 || win[i].height == 0 ||
+            (uint32_t)win[i].col0 + win[i].width > ctx->cfg.width_px ||
+            (uint32_t)win[i].row0 + win[i].height > ctx->cfg.height_px)
+            return nrc(ctx, 0x31, IRHS_NRC_ROOR);
+    }
+    if (nw == 0)
+        nw = 1;
+    for (i = 0; i < nw; i++)
+        total += 2u * (uint32_t)win[i].width * win[i].height;
+    if (ctx->ops.frame_capture == NULL || ctx->ops.frame_read == NULL)
+        return nrc(ctx, 0x31, IRHS_NRC_CNC);
+    ctx->have_frame = 0;
+    ctx->frame_id++;
+    if (ctx->ops.frame_capture(ctx->ops.user, ctx->frame_id, win, (uint32_t)nw, &ts) != 0)
+        return nrc(ctx, 0x31, IRHS_NRC_CNC);
+    memcpy(ctx->windows, win, nw * sizeof win[0]);
+    ctx->n_windows = (uint8_t)nw;
+    ctx->have_frame = 1;
+    ctx->frame_ts_ms = ts;
+    ctx->frame_bytes = total;
+    ctx->frames_captured++;
+    pos = rc_head(ctx, RID_CAPTURE);
+    put_u32(ctx->out + pos, ctx->frame_id);
+    put_u32(ctx->out + pos + 4, ts);
+    put_u32(ctx->out + pos + 8, total);
+    ctx->out[pos + 12] = req[4];
+    return pos + 13u;
+}
+
+static size_t svc_routine(irhs_ctx_t *ctx, const uint8_t *req, size_t len)
+{
+    uint16_t rid;
+    if (len < 2)
+        return nrc(ctx, 0x31, IRHS_NRC_IMLOIF);
+    if (req[1] != 0x01)
+        return nrc(ctx, 0x31, IRHS_NRC_SFNS);
+    if (len < 4)
+        return nrc(ctx, 0x31, IRHS_NRC_IMLOIF);
+    rid = get_be16(req + 2);
+    switch (rid) {
+    case RID_COMMIT:
+        return rid_commit(ctx, len);
+    case RID_CAM2WORLD:
+    case RID_WORLD2CAM:
+        return rid_points(ctx, req, len, rid);
+    case RID_CAPTURE:
+        return rid_capture(ctx, req, len);
+    default:
+        return nrc(ctx, 0x31, IRHS_NRC_ROOR);
+    }
+}
+
+/* ---------------------------------------------------------------- upload */
+static size_t svc_request_upload(irhs_ctx_t *ctx, const uint8_t *req, size_t len, size_t cap)
+{
+    uint32_t addr, size, off;
+    if (ctx->session == SES_DEFAULT)
+        return nrc(ctx, 0x35, IRHS_NRC_SNSIAS);
+    if (len != 11)
+        return nrc(ctx, 0x35, IRHS_NRC_IMLOIF);
+    if (req[1] != 0x00 || req[2] != 0x44)
+        return nrc(ctx, 0x35, IRHS_NRC_ROOR);
+    if (ctx->xfer_active)
+        return nrc(ctx, 0x35, IRHS_NRC_CNC);
+    if (!ctx->have_frame)
+        return nrc(ctx, 0x35, IRHS_NRC_UDNA);
+    addr = get_be32(req + 3);
+    size = get_be32(req + 7);
+    if (addr < IRHS_FRAME_BASE)
+        return nrc(ctx, 0x35, IRHS_NRC_ROOR);
+    off = addr - IRHS_FRAME_BASE;
+    if (off >= ctx->frame_bytes || size == 0 || size > ctx->frame_bytes - off)
+        return nrc(ctx, 0x35, IRHS_NRC_ROOR);
+    ctx->xfer_active = 1;
+    ctx->xfer_next = off;
+    ctx->xfer_end = off + size;
+    ctx->xfer_bsc = 0x01;
+    ctx->xfer_sent_any = 0;
+    ctx->xfer_max_block = (uint32_t)(cap < IRHS_MAX_PDU ? cap : IRHS_MAX_PDU);
+    ctx->out[0] = 0x75;
+    ctx->out[1] = 0x20;
+    put_be16(ctx->out + 2, (uint16_t)ctx->xfer_max_block);
+    return 4;
+}
+
+static size_t svc_transfer_data(irhs_ctx_t *ctx, const uint8_t *req, size_t len)
+{
+    uint8_t bsc;
+    uint32_t off, n;
+    if (ctx->session == SES_DEFAULT)
+        return nrc(ctx, 0x36, IRHS_NRC_SNSIAS);
+    if (len != 2)
+        return nrc(ctx, 0x36, IRHS_NRC_IMLOIF);
+    if (!ctx->xfer_active)
+        return nrc(ctx, 0x36, IRHS_NRC_RSE);
+    bsc = req[1];
+    if (bsc == ctx->xfer_bsc) {
+        if (ctx->xfer_next >= ctx->xfer_end)
+            return nrc(ctx, 0x36, IRHS_NRC_RSE);
+        off = ctx->xfer_next;
+        n = ctx->xfer_end - off;
+        if (n > ctx->xfer_max_block - 2u)
+            n = ctx->xfer_max_block - 2u;
+    } else if (ctx->xfer_sent_any && bsc == (uint8_t)(ctx->xfer_bsc - 1u)) {
+        off = ctx->xfer_prev;
+        n = ctx->xfer_prev_len;
+    } else {
+        return nrc(ctx, 0x36, IRHS_NRC_WBSC);
+    }
+    if (ctx->ops.frame_read(ctx->ops.user, off, ctx->out + 2, n) != 0)
+        return nrc(ctx, 0x36, IRHS_NRC_GPF);
+    if (bsc == ctx->xfer_bsc) {
+        ctx->xfer_prev = off;
+        ctx->xfer_prev_len = n;
+        ctx->xfer_next = off + n;
+        ctx->xfer_bsc = (uint8_t)(ctx->xfer_bsc + 1u);
+        ctx->xfer_sent_any = 1;
+    }
+    ctx->out[0] = 0x76;
+    ctx->out[1] = bsc;
+    return 2u + n;
+}
+
+static size_t svc_transfer_exit(irhs_ctx_t *ctx, size_t len)
+{
+    if (ctx->session == SES_DEFAULT)
+        return nrc(ctx, 0x37, IRHS_NRC_SNSIAS);
+    if (len != 1)
+        return nrc(ctx, 0x37, IRHS_NRC_IMLOIF);
+    if (!ctx->xfer_active || ctx->xfer_next < ctx->xfer_end)
+        return nrc(ctx, 0x37, IRHS_NRC_RSE);
+    ctx->xfer_active = 0;
+    ctx->out[0] = 0x77;
+    return 1;
+}
+
+/* ---------------------------------------------------------------- entry point */
+size_t irhs_uds_handle(irhs_ctx_t *ctx, const uint8_t *req, size_t req_len, uint8_t *resp,
+                       size_t resp_cap)
+{
+    uint32_t now;
+    size_t n;
+    if (ctx == NULL || req == NULL || resp == NULL || req_len == 0 || resp_cap < 3)
+        return 0;
+    now = now_ms(ctx);
+    tick(ctx, now);
+    ctx->last_req_ms = now;
+    if (req_len > IRHS_MAX_PDU) {
+        n = nrc(ctx, req[0], IRHS_NRC_IMLOIF);
+    } else {
+        switch (req[0]) {
+        case 0x10: n = svc_dsc(ctx, req, req_len); break;
+        case 0x11: n = svc_reset(ctx, req, req_len); break;
+        case 0x22: n = svc_rdbi(ctx, req, req_len, resp_cap); break;
+        case 0x27: n = svc_security(ctx, req, req_len, now); break;
+        case 0x2E: n = svc_wdbi(ctx, req, req_len); break;
+        case 0x31: n = svc_routine(ctx, req, req_len); break;
+        case 0x35: n = svc_request_upload(ctx, req, req_len, resp_cap); break;
+        case 0x36: n = svc_transfer_data(ctx, req, req_len); break;
+        case 0x37: n = svc_transfer_exit(ctx, req_len); break;
+        case 0x3E: n = svc_tester_present(ctx, req, req_len); break;
+        default: n = nrc(ctx, req[0], IRHS_NRC_SNS); break;
+        }
+    }
+    if (n > resp_cap)
+        n = nrc(ctx, req[0], IRHS_NRC_RTL);
+    memcpy(resp, ctx->out, n);
+    return n;
+}
+
+/* ---------------------------------------------------------------- periodic frames */
+void irhs_can_heartbeat(irhs_ctx_t *ctx, uint8_t out[8])
+{
+    uint32_t now = now_ms(ctx);
+    tick(ctx, now);
+    out[0] = ctx->hb_counter++;
+    out[1] = ctx->session;
+    out[2] = (uint8_t)((ctx->active_slot >= 0 ? 0x01u : 0u) | (ctx->unlocked ? 0x02u : 0u) |
+                       (ctx->lockout ? 0x04u : 0u) | (ctx->xfer_active ? 0x08u : 0u) |
+                       ((uint8_t)(ctx->active_slot + 1) << 4));
+    put_u32(out + 3, now - ctx->boot_ms);
+    out[7] = ctx->last_commit;
+}
+
+void irhs_can_store_status(const irhs_ctx_t *ctx, uint8_t out[8])
+{
+    put_u32(out, ctx->active_slot >= 0 ? ctx->slot[ctx->active_slot].seq : 0u);
+    put_u32(out + 4, ctx->active_slot >= 0 ? ctx->active.crc32 : 0u);
+}

@@ -1,0 +1,2 @@
+#include "testutil.h"
+int main(void) { return test_summary("test_powercut"); }
