@@ -19,19 +19,25 @@ class ImageGeometry:
     lens_radius_px: float = FOCAL_MM * 1000.0 / PITCH_UM * np.radians(90.0)
     width: int = SENSOR_WIDTH
     height: int = SENSOR_HEIGHT
+    uncertainty_px: float = 8.0              # how far the true edges may be from these circles
 
     @classmethod
-    def from_model(cls, model, blind_field_deg=30.0, lens_field_max_deg=90.0):
-        """From a camera model with ``rho_of_theta`` (Scaramuzza) or ``f_px`` (equidistant)."""
+    def from_model(cls, model, blind_field_deg=30.0, lens_field_max_deg=90.0, uncertainty_px=2.0):
+        """From a camera model with ``rho_of_theta`` (Scaramuzza) or ``f_px`` (equidistant);
+        ``uncertainty_px``: how well that model is known (2 px: a calibration of the same type)."""
         if hasattr(model, "rho_of_theta"):
             rb, rl = (float(model.rho_of_theta(np.radians(a)))
                       for a in (blind_field_deg, lens_field_max_deg))
         else:
             rb, rl = (model.f_px * np.radians(a) for a in (blind_field_deg, lens_field_max_deg))
-        return cls((float(model.u0), float(model.v0)), rb, rl, model.width, model.height)
+        return cls((float(model.u0), float(model.v0)), rb, rl, model.width, model.height,
+                   float(uncertainty_px))
 
     def radial_px(self, u, v):
         return float(np.hypot(u - self.centre_uv[0], v - self.centre_uv[1]))
+
+
+REFINES = ("centroid", "window", "gaussian")
 
 
 @dataclass(frozen=True)
@@ -52,15 +58,25 @@ class DetectionConfig:
     min_sum_counts: float = 300.0            # signal floor of a real target
     hot_pixel_ratio: float = 4.0             # peak / brightest neighbour above which: hot pixel
     flatness_k_sigma: float = 6.0            # ring residual RMS limit, in noise sigmas
-    refine: str = "centroid"                 # "centroid" | "gaussian" (least-squares fit)
+    refine: str = "centroid"                 # "centroid": overlap-weighted aperture centroid;
+                                             # "window": plain centroid of the pixel window;
+                                             # "gaussian": least-squares pixel-integrated Gaussian
     noise_sigma_counts: float | None = None  # None: estimated from the frame
     # --- matching
     gate_px: float = 12.0
     ambiguity_px: float = 3.0
     reject_ambiguous_frames: bool = True
     geometry: ImageGeometry = ImageGeometry()
-    edge_margin_px: float = 10.0             # rough-geometry distance under which a non-flat
-                                             # background is blamed on the blind/lens edge
+    spot_radius_px: float = 3.0              # a spot closer than this + geometry.uncertainty_px to
+                                             # the blind/lens edge is rejected as truncated
+    merged_peak_ratio: float = 0.25          # a second maximum above this fraction of the peak,
+                                             # >= 2 px away: two merged spots
+
+    def __post_init__(self):
+        if self.refine not in REFINES:
+            raise ValueError(f"refine must be one of {REFINES}, not {self.refine!r}")
+        if self.window_radius_px < 1 or self.ring_width_px < 1:
+            raise ValueError("window_radius_px and ring_width_px must be >= 1")
 
     def replace(self, **kw) -> "DetectionConfig":
         return replace(self, **kw)

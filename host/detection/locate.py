@@ -75,6 +75,7 @@ def locate_paper(img, config: DetectionConfig = DetectionConfig(), origin=(0, 0)
 # The default method: top-hat candidates, background-plane-subtracted windowed centroid
 # ----------------------------------------------------------------------------------------------
 _TOPHAT_KERNEL = cv2.getStructuringElement(cv2.MORPH_RECT, (7, 7))
+_3X3 = np.ones((3, 3), np.uint8)
 
 
 def _ring_design(R, Wr):
@@ -118,6 +119,28 @@ def _gauss_fit(s, du, dv, u_c, v_c):
     return float(r.x[1]), float(r.x[2])
 
 
+def _aperture_centroid(s, du, dv, ou, ov, R, iterations=6):
+    """Centroid in a square aperture of half-width R centred on the current estimate, edge pixels
+    weighted by their overlap with it. A window fixed on the pixel grid is asymmetric about a spot
+    that is not centred in its pixel (the S-curve of plain windowed centroids); this one is
+    symmetric about its own result."""
+    x = du[0].astype(float)
+    y = dv[:, 0].astype(float)
+    for _ in range(iterations):
+        wx = np.clip(np.minimum(x + 0.5, ou + R) - np.maximum(x - 0.5, ou - R), 0.0, 1.0)
+        wy = np.clip(np.minimum(y + 0.5, ov + R) - np.maximum(y - 0.5, ov - R), 0.0, 1.0)
+        w = s * wy[:, None] * wx[None, :]
+        tot = w.sum()
+        if tot <= 0:
+            break
+        nu, nv = float((w * du).sum() / tot), float((w * dv).sum() / tot)
+        done = abs(nu - ou) < 1e-4 and abs(nv - ov) < 1e-4
+        ou, ov = nu, nv
+        if done:
+            break
+    return ou, ov
+
+
 def locate_default(img, config: DetectionConfig = DetectionConfig(), origin=(0, 0)):
     """The station's detector. Candidates: a 7x7 white top-hat (removes the background, its
     gradient and the blind/lens edges) above ``detect_k_sigma`` noise sigmas. Each candidate: a
@@ -141,13 +164,23 @@ def locate_default(img, config: DetectionConfig = DetectionConfig(), origin=(0, 
     WIN = ~RING
     ring_du, ring_dv = DU[RING].astype(float), DV[RING].astype(float)
     geo = config.geometry
-    peaks = []
+    edge_px = config.spot_radius_px + geo.uncertainty_px
+    peaks, rejected = [], []
     for i in range(1, n):
         x, y, w, h, area = stats[i]
-        sub = np.where(labels[y:y + h, x:x + w] == i, ff[y:y + h, x:x + w], -np.inf)
+        sub = np.where(labels[y:y + h, x:x + w] == i, th[y:y + h, x:x + w], 0.0).astype(np.float32)
         k = int(np.argmax(sub))
-        peaks.append((y + k // w, x + k % w, int(area)))
-    spots, rejected = [], []
+        pr, pc = y + k // w, x + k % w
+        maxima = (sub >= cv2.dilate(sub, _3X3)) & (sub > config.merged_peak_ratio * sub.max())
+        mr, mc = np.nonzero(maxima)
+        far = np.maximum(np.abs(mr + y - pr), np.abs(mc + x - pc)) >= 2
+        if far.any():    # two or more separate maxima in one blob: merged spots
+            rejected.append(Rejection(float(pc + c0), float(pr + r0), "merged"))
+            for a, b in zip(mr[far], mc[far]):
+                rejected.append(Rejection(float(b + x + c0), float(a + y + r0), "merged"))
+            continue
+        peaks.append((pr, pc, int(area)))
+    spots = []
     P = np.array([(p[0], p[1]) for p in peaks], float).reshape(-1, 2)
     for j, (pr, pc, area) in enumerate(peaks):
         u_pk, v_pk = float(pc + c0), float(pr + r0)
@@ -205,14 +238,12 @@ def locate_default(img, config: DetectionConfig = DetectionConfig(), origin=(0, 
                 reason = "saturated"
             elif pk > 0 and pk > config.hot_pixel_ratio * max(float(neigh.max()), sigma):
                 reason = "hot_pixel"
+            elif abs(geo.radial_px(u_c + ou, v_c + ov) - geo.blind_radius_px) < edge_px:
+                reason = "truncated_blind"
+            elif abs(geo.radial_px(u_c + ou, v_c + ov) - geo.lens_radius_px) < edge_px:
+                reason = "truncated_lens"
             elif rms > config.flatness_k_sigma * sigma:
-                rad = geo.radial_px(u_c, v_c)
-                if abs(rad - geo.blind_radius_px) < config.edge_margin_px:
-                    reason = "truncated_blind"
-                elif abs(rad - geo.lens_radius_px) < config.edge_margin_px:
-                    reason = "truncated_lens"
-                else:
-                    reason = "background_not_flat"
+                reason = "background_not_flat"
             elif tot < config.min_sum_counts:
                 reason = "too_faint"
         if reason is not None:
@@ -223,5 +254,7 @@ def locate_default(img, config: DetectionConfig = DetectionConfig(), origin=(0, 
             continue
         if config.refine == "gaussian":
             ou, ov = _gauss_fit(s, du, dv, ou, ov)
+        elif config.refine == "centroid":
+            ou, ov = _aperture_centroid(s, du, dv, ou, ov, R)
         spots.append(Spot(u_c + ou, v_c + ov, float(tot), float(s.max()), area, None, flags))
     return spots, rejected

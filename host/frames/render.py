@@ -39,8 +39,8 @@ STATES = ("visible", "near_edge", "truncated_border", "truncated_blind", "trunca
 ``CLEAR_MARGIN_PX``; ``near_edge`` = whole but closer than that (a detector may reject it);
 ``truncated_*`` = more than ``TRUNCATED_LOSS`` of its energy is cut off by the sensor border,
 the blind centre or the lens image edge; ``not_imaged`` = (nearly) nothing of it is on the frame."""
-CLEAR_MARGIN_PX = 8.0
-TRUNCATED_LOSS = 1e-3
+CLEAR_MARGIN_PX = 10.0
+TRUNCATED_LOSS = 5e-3
 NOT_IMAGED_FRACTION = 0.02
 
 

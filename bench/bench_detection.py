@@ -1,0 +1,252 @@
+"""Detection bench: rendered frames over the paper's whole pose plan -> each detector -> errors.
+
+For the Table 2 truth (printed offset form) and the pose plan X 0..90 by 5, Z 0..350 by 10 (684
+poses), at default realism (host.frames.RenderSettings()), prints for each method:
+  RMS and max centre error against the rendered truth (the exact projection of the disc centre),
+  the mean bias, the error as a function of pixel phase (the S-curve: mean and RMS per phase bin),
+  found / matched / false-match counts, truncated spots wrongly accepted, median ms per frame;
+the Cramer-Rao bound of the centre for the rendered spots and noise and each method's ratio to it;
+and the end-to-end result: detected points -> host.calibration.estimator.calibrate -> RRE (Eq. 20)
+of the calibrated model against the truth at the 665 true points.
+
+Predictions for matching come from a ROUGH model (the truth perturbed: principal point 2-3 px off,
+k = 1, s = 0, mount angles off by 0.3-0.5 deg, camera and targets off by 0.05 units), as the station
+would have from the sensor type's nominal calibration and a site survey of the targets.
+
+    .venv/bin/python bench/bench_detection.py [--glints N] [--every K] [--no-calibrate]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from host.calibration.models import TABLE2_TRUE_INTRINSICS  # noqa: E402
+from host.calibration.simulation import (TABLE2_TRUE_EXTRINSICS, Extrinsics, Observations,  # noqa: E402
+                                         observe, pose_plan)
+from host.detection import DetectionConfig, ImageGeometry, detect  # noqa: E402
+from host.frames import DEFAULT_TEMPS_C, RenderSettings, render_frame, spot_patches  # noqa: E402
+from host.frames.render import noise_sigma_counts  # noqa: E402
+
+TRUTH_CAM = TABLE2_TRUE_INTRINSICS
+TRUTH_EXT = TABLE2_TRUE_EXTRINSICS
+ROUGH_CAM = TRUTH_CAM.with_params([193.0, 147.5, 1.0, 0.0, *TRUTH_CAM.a])
+ROUGH_EXT = Extrinsics(TRUTH_EXT.targets + np.array([[0.05, -0.05, 0.0], [-0.05, 0.05, 0.05],
+                                                     [0.05, 0.05, -0.05]]),
+                       TRUTH_EXT.camera_xyz + 0.05, TRUTH_EXT.alpha_deg + 0.3,
+                       TRUTH_EXT.beta_deg - 0.3, TRUTH_EXT.phi_deg + 0.5, TRUTH_EXT.offset_form)
+METHODS = {  # name: (detect method, config changes)
+    "paper": ("paper", {}),
+    "default": ("default", {}),
+    "default:window": ("default", {"refine": "window"}),
+    "default:gaussfit": ("default", {"refine": "gaussian"}),
+}
+PHASE_BINS = np.linspace(-0.5, 0.5, 6)
+
+
+def predictions(wx, wz):
+    X = ROUGH_EXT.points_in_camera(np.array([wx]), np.array([wz]))[0]
+    uv, ok = ROUGH_CAM.project(X)
+    th = np.degrees(np.arctan2(np.hypot(X[:, 0], X[:, 1]), X[:, 2]))
+    vis = ok & (th >= 30) & (th < 90) & (uv[:, 0] > -2) & (uv[:, 0] < 385) & (uv[:, 1] > -2) \
+        & (uv[:, 1] < 289)
+    uv[~vis] = np.nan
+    return uv
+
+
+def _embed(patch, col0, row0, shape):
+    out = np.zeros(shape)
+    r, c = patch.row0 - row0, patch.col0 - col0
+    h, w = patch.counts.shape
+    rr0, cc0 = max(r, 0), max(c, 0)
+    rr1, cc1 = min(r + h, shape[0]), min(c + w, shape[1])
+    out[rr0:rr1, cc0:cc1] = patch.counts[rr0 - r:rr1 - r, cc0 - c:cc1 - c]
+    return out
+
+
+def crb_px(wx, wz, settings, truths):
+    """Cramer-Rao bound of (u, v) for each visible spot: Fisher information of the noise-free
+    pixel values with nuisance amplitude and background plane, noise = temporal + fixed-pattern
+    offset and gain + quantisation, per pixel. Returns {target: sqrt((var_u + var_v) / 2)}."""
+    d = 0.02
+    base, _ = spot_patches(TRUTH_CAM, TRUTH_EXT, DEFAULT_TEMPS_C, wx, wz, settings)
+    pu, _ = spot_patches(TRUTH_CAM.with_params(TRUTH_CAM.params + [d, 0, 0, 0, 0, 0, 0, 0]),
+                         TRUTH_EXT, DEFAULT_TEMPS_C, wx, wz, settings)
+    pv, _ = spot_patches(TRUTH_CAM.with_params(TRUTH_CAM.params + [0, d, 0, 0, 0, 0, 0, 0]),
+                         TRUTH_EXT, DEFAULT_TEMPS_C, wx, wz, settings)
+    s_t = noise_sigma_counts(settings)
+    bg = 2100.0
+    out = {}
+    for t, b, a, c in zip(truths, base, pu, pv):
+        if t.state != "visible" or b is None:
+            continue
+        c0, r0 = b.col0 - 2, b.row0 - 2
+        shape = (b.counts.shape[0] + 4, b.counts.shape[1] + 4)
+        mu, mu_u, mu_v = (_embed(p, c0, r0, shape) for p in (b, a, c))
+        du = (mu_u - mu) / d
+        dv = (mu_v - mu) / d
+        rows, cols = np.mgrid[0:mu.shape[0], 0:mu.shape[1]]
+        J = np.stack([du.ravel(), dv.ravel(), mu.ravel() / max(mu.max(), 1e-9),
+                      np.ones(mu.size), cols.ravel() - cols.mean(), rows.ravel() - rows.mean()], 1)
+        var = (s_t**2 + settings.fpn_offset_counts**2 + (settings.fpn_gain_rel * (mu + bg)) ** 2
+               + 1.0 / 12.0).ravel()
+        F = J.T @ (J / var[:, None])
+        C = np.linalg.inv(F)
+        out[t.target] = float(np.sqrt((C[0, 0] + C[1, 1]) / 2.0))
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--glints", type=int, default=0, help="spurious reflections per target")
+    ap.add_argument("--every", type=int, default=1, help="use every K-th pose (quick look)")
+    ap.add_argument("--no-calibrate", action="store_true", help="skip the end-to-end calibration")
+    args = ap.parse_args(argv)
+
+    settings = RenderSettings(glints_per_target=args.glints)
+    geometry = ImageGeometry.from_model(ROUGH_CAM, uncertainty_px=3.0)
+    cfgs = {m: DetectionConfig(geometry=geometry).replace(**kw) for m, (_, kw) in METHODS.items()}
+    wx_all, wz_all = pose_plan()
+    poses = list(range(0, len(wx_all), args.every))
+    stats = {m: {"err": [], "phase": [], "found": 0, "matched": 0, "false": 0, "trunc_acc": 0,
+                 "near": 0, "ms": [], "obs": []} for m in METHODS}
+    n_vis = n_trunc = n_near = 0
+    pred_err = []
+    crbs = []
+    render_ms = []
+    t_start = time.perf_counter()
+    for i in poses:
+        wx, wz = wx_all[i], wz_all[i]
+        t0 = time.perf_counter()
+        frame = render_frame(TRUTH_CAM, TRUTH_EXT, DEFAULT_TEMPS_C, wx, wz, settings, seed=i)
+        render_ms.append((time.perf_counter() - t0) * 1e3)
+        pred = predictions(wx, wz)
+        truth = frame.truth
+        vis = [t for t in truth if t.state == "visible"]
+        n_vis += len(vis)
+        n_trunc += sum(t.state.startswith("truncated") for t in truth)
+        n_near += sum(t.state == "near_edge" for t in truth)
+        for t in vis:
+            if np.isfinite(pred[t.target - 1]).all():
+                pred_err.append(np.hypot(*(pred[t.target - 1] - np.array(t.uv))))
+        if vis:
+            crbs.extend(crb_px(wx, wz, settings, truth).values())
+        for m, (method, _) in METHODS.items():
+            st = stats[m]
+            t0 = time.perf_counter()
+            res = detect(frame.pixels, method, pred, cfgs[m])
+            st["ms"].append((time.perf_counter() - t0) * 1e3)
+            matched = res.matched()
+            for t in vis:
+                if any(np.hypot(s.u - t.uv[0], s.v - t.uv[1]) < 1.0 for s in res.spots):
+                    st["found"] += 1
+                s = matched.get(t.target)
+                if s is not None and np.hypot(s.u - t.uv[0], s.v - t.uv[1]) < 1.0:
+                    st["matched"] += 1
+                    e = (s.u - t.uv[0], s.v - t.uv[1])
+                    st["err"].append(e)
+                    st["phase"].append((t.uv[0] - np.round(t.uv[0]), t.uv[1] - np.round(t.uv[1])))
+            for tg, s in matched.items():
+                t = truth[tg - 1]
+                if not (np.isfinite(t.uv[0]) and np.hypot(s.u - t.uv[0], s.v - t.uv[1]) < 1.0):
+                    st["false"] += 1
+                elif t.state.startswith("truncated"):
+                    st["trunc_acc"] += 1
+                elif t.state == "near_edge":
+                    st["near"] += 1
+                st["obs"].append((i, wx, wz, tg - 1, s.u, s.v))
+    wall = time.perf_counter() - t_start
+
+    sig = noise_sigma_counts(settings)
+    crb = float(np.sqrt(np.mean(np.square(crbs)))) if crbs else float("nan")
+    print(f"bench_detection: {len(poses)} poses, {n_vis} fully visible target spots, {n_near} near "
+          f"an edge, {n_trunc} truncated; glints/target {args.glints}; temps {DEFAULT_TEMPS_C} C")
+    print(f"  noise: temporal {sig:.2f} counts (NETD {settings.netd_k * 1e3:.0f} mK), FPN offset "
+          f"{settings.fpn_offset_counts} counts, gain {settings.fpn_gain_rel:.1%}")
+    print(f"  render: median {np.median(render_ms):.2f} ms/frame; rough-model prediction error "
+          f"median {np.median(pred_err):.2f} px, max {np.max(pred_err):.2f} px")
+    print(f"  Cramer-Rao bound of the centre (per axis, RMS over visible spots): {crb:.4f} px")
+    print()
+    hdr = (f"  {'method':18s} {'RMS u':>7s} {'RMS v':>7s} {'RMS':>7s} {'max':>7s} {'bias u':>8s} "
+           f"{'bias v':>8s} {'RMS/CRB':>8s} {'found':>6s} {'match':>6s} {'false':>6s} {'trunc':>6s} "
+           f"{'near':>6s} {'ms':>6s}")
+    print(hdr)
+    rms_of = {}
+    for m, st in stats.items():
+        e = np.array(st["err"]).reshape(-1, 2)
+        rms_uv = np.sqrt(np.mean(e**2, 0))
+        rms = float(np.sqrt(np.mean(e**2)))
+        rms_of[m] = rms
+        print(f"  {m:18s} {rms_uv[0]:7.4f} {rms_uv[1]:7.4f} {rms:7.4f} {np.abs(e).max():7.4f} "
+              f"{e[:, 0].mean():+8.4f} {e[:, 1].mean():+8.4f} {rms / crb:8.1f} "
+              f"{st['found']:>6d} {st['matched']:>6d} {st['false']:>6d} {st['trunc_acc']:>6d} "
+              f"{st['near']:>6d} {np.median(st['ms']):6.2f}")
+    print(f"  (found/match: of the {n_vis} fully visible; false: matched to a wrong place; trunc: "
+          f"truncated spots accepted, of {n_trunc}; near: near-edge spots matched, of {n_near}; "
+          f"ms: median per frame)")
+    print()
+    print("  S-curve: error vs pixel phase (truth - nearest pixel centre), mean / RMS per bin, px")
+    centers = 0.5 * (PHASE_BINS[1:] + PHASE_BINS[:-1])
+    print(f"  {'method':18s} {'axis':4s} " + " ".join(f"{c:+13.1f}" for c in centers))
+    for m, st in stats.items():
+        e = np.array(st["err"]).reshape(-1, 2)
+        ph = np.array(st["phase"]).reshape(-1, 2)
+        for ax, name in ((0, "u"), (1, "v")):
+            cells = []
+            for lo, hi in zip(PHASE_BINS[:-1], PHASE_BINS[1:]):
+                sel = (ph[:, ax] >= lo) & (ph[:, ax] < hi)
+                x = e[sel, ax]
+                cells.append(f"{x.mean():+.4f}/{np.sqrt(np.mean(x**2)):.4f}" if len(x) else "-")
+            print(f"  {m:18s} {name:4s} " + " ".join(f"{c:>13s}" for c in cells))
+    print()
+    ratio = rms_of["default"] / rms_of["paper"]
+    print(f"  goal: default RMS <= 0.5 x paper RMS: {ratio:.3f} x "
+          f"({'met' if ratio <= 0.5 else 'NOT met'})")
+    e = np.array(stats["default"]["err"])
+    worst_bias = float(np.abs(e.mean(0)).max())
+    print(f"  goal: no systematic bias > 0.01 px: worst mean bias {worst_bias:.4f} px "
+          f"({'met' if worst_bias <= 0.01 else 'NOT met'})")
+    sd = stats["default"]
+    ok = sd["found"] == n_vis and sd["matched"] == n_vis and sd["false"] == 0 and sd["trunc_acc"] == 0
+    print(f"  goal: every fully visible target found and matched, no false match: "
+          f"{sd['matched']}/{n_vis}, false {sd['false']}, truncated accepted {sd['trunc_acc']} "
+          f"({'met' if ok else 'NOT met'})")
+    print(f"  goal: speed paper <= 1 ms, default <= 3 ms (median): "
+          f"{np.median(stats['paper']['ms']):.2f} ms, {np.median(sd['ms']):.2f} ms")
+    print(f"  wall time {wall:.1f} s")
+
+    if args.no_calibrate:
+        return 0
+    try:
+        from host.calibration.estimator import calibrate, rre_px
+    except ImportError as exc:
+        print(f"  end-to-end: estimator not available ({exc})")
+        return 0
+    clean = observe(TRUTH_CAM, TRUTH_EXT, wx_all, wz_all)
+    print()
+    print(f"  end-to-end: detected points -> calibrate (Table 2 guesses) -> RRE at the "
+          f"{len(clean)} true points")
+    for m in ("paper", "default"):
+        rows = np.array(stats[m]["obs"], float).reshape(-1, 6)
+        obs = Observations(rows[:, 0].astype(int), rows[:, 1], rows[:, 2], rows[:, 3].astype(int),
+                           rows[:, 4:6])
+        t0 = time.perf_counter()
+        try:
+            result = calibrate(obs)
+        except Exception as exc:  # report, do not hide: the bench prints what happened
+            print(f"  {m:18s} calibrate failed: {type(exc).__name__}: {exc}")
+            continue
+        uv_est = result.predict(clean)
+        rre = rre_px(clean.uv, uv_est)
+        print(f"  {m:18s} points {len(obs):4d}  MRE {result.mre_px:.4f} px  RRE {rre:.4f} px  "
+              f"converged {result.converged}  ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

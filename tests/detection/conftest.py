@@ -1,0 +1,14 @@
+import pytest
+
+from host.calibration.models import TABLE2_TRUE_INTRINSICS
+from host.calibration.simulation import TABLE2_TRUE_EXTRINSICS
+
+
+@pytest.fixture
+def cam():
+    return TABLE2_TRUE_INTRINSICS
+
+
+@pytest.fixture
+def ext():
+    return TABLE2_TRUE_EXTRINSICS
