@@ -16,8 +16,9 @@ def add_arguments(parser):
                         help="the paper's method as printed, or the station's default (default)")
     parser.add_argument("--json", action="store_true",
                         help="JSON output (the only format; accepted for scripts that pass it)")
-    parser.add_argument("--radial-order", nargs="+", type=int, metavar="TARGET",
-                        help="target numbers innermost first, for the paper's radial matching")
+    parser.add_argument("--radial-order", metavar="T1,T2,...",
+                        help="target numbers innermost first, comma-separated (e.g. 3,1,2): "
+                             "assigns targets by radial distance (the paper's step 4)")
 
 
 def run(args) -> int:
@@ -28,10 +29,15 @@ def run(args) -> int:
     from host.errors import InputError
     from host.frames.io import read_frame
 
-    if args.radial_order is not None and (len(set(args.radial_order)) != len(args.radial_order)
-                                          or min(args.radial_order) < 1):
-        raise InputError("must be distinct target numbers >= 1", field="--radial-order",
-                         value=args.radial_order)
+    order = None
+    if args.radial_order is not None:
+        try:
+            order = [int(x) for x in args.radial_order.split(",")]
+        except ValueError:
+            order = []
+        if not order or len(set(order)) != len(order) or min(order) < 1:
+            raise InputError("must be distinct target numbers >= 1, comma-separated",
+                             field="--radial-order", value=args.radial_order)
     failed = 0
     for path in args.frames:
         try:
@@ -40,6 +46,6 @@ def run(args) -> int:
             print(f"irhs detect: error: {exc}", file=sys.stderr)
             failed += 1
             continue
-        result = detect(pixels, args.method, radial_order=args.radial_order)
+        result = detect(pixels, args.method, radial_order=order)
         print(json.dumps(result.as_dict(frame=path)), flush=True)
     return 1 if failed else 0
