@@ -35,6 +35,11 @@ class LineLink:
                                                    write_timeout=self.timeout_s)
             except (serial.SerialException, ValueError, OSError) as exc:
                 raise CommsError(f"cannot open {self.url}: {exc}", device=self.device) from exc
+            sock = getattr(self._port, "_socket", None)
+            if sock is not None:   # socket://: send each short command at once (no Nagle delay)
+                import socket
+
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
 
     def close(self) -> None:
         with self._lock:
