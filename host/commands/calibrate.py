@@ -22,6 +22,8 @@ def add_arguments(parser):
                         help="robust loss; outliers are reported, dropped and the inliers re-solved")
     parser.add_argument("--robust-scale-px", type=float, default=1.0,
                         help="soft threshold of the robust loss in step 3, px (default 1)")
+    parser.add_argument("--max-evals", type=int, default=5000,
+                        help="limit of residual evaluations per least-squares step (default 5000)")
     parser.add_argument("--outlier-sigma", type=float, default=5.0,
                         help="outlier threshold in robust standard deviations (default 5)")
 
@@ -48,6 +50,8 @@ def run(args) -> int:
                              value=args.order) from None
         if order < 2 or order > 10:
             raise InputError("must be between 2 and 10", field="--order", value=order)
+    if args.max_evals < 1:
+        raise InputError("must be >= 1", field="--max-evals", value=args.max_evals)
     for name in ("robust_scale_px", "outlier_sigma"):
         if not getattr(args, name) > 0:
             raise InputError("must be > 0", field="--" + name.replace("_", "-"),
@@ -56,7 +60,8 @@ def run(args) -> int:
     obs = read_obs_csv(args.obs, n_targets=len(guess.targets))
     opt = CalibrationOptions(order=order, select_order=select, offset_form=args.offset_form,
                              fixed_z1=args.fixed_z1, robust_loss=args.robust,
-                             robust_scale_px=args.robust_scale_px, outlier_sigma=args.outlier_sigma)
+                             robust_scale_px=args.robust_scale_px, outlier_sigma=args.outlier_sigma,
+                             max_nfev=args.max_evals)
     try:
         result = calibrate(obs, guess, opt)
     except InputError as exc:
