@@ -222,30 +222,45 @@ def main(argv=None):
 
     if args.no_calibrate:
         return 0
-    try:
-        from host.calibration.estimator import calibrate, rre_px
-    except ImportError as exc:
-        print(f"  end-to-end: estimator not available ({exc})")
-        return 0
+    end_to_end(stats, wx_all, wz_all)
+    return 0
+
+
+def end_to_end(stats, wx_all, wz_all):
+    """Detected points -> OBS.csv -> `irhs calibrate` (Table 2 guesses) -> RESULT.json -> RRE of
+    the calibrated model at the true points (Eq. 20)."""
+    import subprocess
+    import tempfile
+
+    from host.calibration.obsio import format_obs_csv, parse_result_json
+
     clean = observe(TRUTH_CAM, TRUTH_EXT, wx_all, wz_all)
     print()
-    print(f"  end-to-end: detected points -> calibrate (Table 2 guesses) -> RRE at the "
-          f"{len(clean)} true points")
-    for m in ("paper", "default"):
-        rows = np.array(stats[m]["obs"], float).reshape(-1, 6)
-        obs = Observations(rows[:, 0].astype(int), rows[:, 1], rows[:, 2], rows[:, 3].astype(int),
-                           rows[:, 4:6])
-        t0 = time.perf_counter()
-        try:
-            result = calibrate(obs)
-        except Exception as exc:  # report, do not hide: the bench prints what happened
-            print(f"  {m:18s} calibrate failed: {type(exc).__name__}: {exc}")
-            continue
-        uv_est = result.predict(clean)
-        rre = rre_px(clean.uv, uv_est)
-        print(f"  {m:18s} points {len(obs):4d}  MRE {result.mre_px:.4f} px  RRE {rre:.4f} px  "
-              f"converged {result.converged}  ({time.perf_counter() - t0:.1f} s)")
-    return 0
+    print(f"  end-to-end: detected points -> OBS.csv -> irhs calibrate (Table 2 guesses) -> RRE at "
+          f"the {len(clean)} true points (the paper: MRE 0.148 px on real frames)")
+    with tempfile.TemporaryDirectory() as tmp:
+        for m in ("paper", "default"):
+            rows = np.array(stats[m]["obs"], float).reshape(-1, 6)
+            obs = Observations(rows[:, 0].astype(int), rows[:, 1], rows[:, 2],
+                               rows[:, 3].astype(int), rows[:, 4:6])
+            obs_path, res_path = Path(tmp) / f"{m}.csv", Path(tmp) / f"{m}.json"
+            obs_path.write_text(format_obs_csv(obs))
+            t0 = time.perf_counter()
+            r = subprocess.run([sys.executable, "-m", "host.cli", "calibrate", str(obs_path),
+                                "--out", str(res_path)], capture_output=True, text=True,
+                               cwd=str(Path(__file__).resolve().parents[1]))
+            dt = time.perf_counter() - t0
+            if not res_path.exists():
+                print(f"  {m:18s} irhs calibrate exit {r.returncode}: {r.stderr.strip()}")
+                continue
+            model, ex = parse_result_json(res_path.read_text(), str(res_path))
+            X = ex.points_in_camera(clean.omega_x_deg, clean.omega_z_deg)
+            uv_est = model.project(X[np.arange(len(clean)), clean.target_idx0])[0]
+            d = clean.uv - uv_est
+            rre = float(np.sqrt(np.nanmean(d * d)))
+            mre = __import__("json").loads(res_path.read_text()).get("mre_px", float("nan"))
+            print(f"  {m:18s} points {len(obs):4d}  MRE {mre:.4f} px  RRE {rre:.4f} px  "
+                  f"exit {r.returncode}  ({dt:.1f} s)")
 
 
 if __name__ == "__main__":

@@ -76,10 +76,11 @@ class SpotPatch:
 
 @dataclass
 class RenderedFrame:
-    """A rendered frame: ``pixels`` uint16 (rows, cols) of ``adc_bits`` counts, the per-target truth,
-    and, if windows were asked for, ``windows``/``window_pixels`` (crops of the same frame)."""
+    """A rendered frame: ``pixels`` uint16 (rows, cols) of ``adc_bits`` counts (None when only
+    windows were rendered), the per-target truth, and, if windows were asked for,
+    ``windows``/``window_pixels``."""
 
-    pixels: np.ndarray
+    pixels: np.ndarray | None
     truth: tuple
     omega_x_deg: float
     omega_z_deg: float
@@ -168,11 +169,15 @@ def _disc_normals_C(extrinsics, R_C_B, X_C, settings):
     return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
+def _cross(a, b):
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def _perp_basis(n):
     a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(n, a)
+    e1 = _cross(n, a)
     e1 /= np.linalg.norm(e1)
-    return e1, np.cross(n, e1)
+    return e1, _cross(n, e1)
 
 
 def _render_disc(camera, c, n, radius, settings, kernel):
@@ -233,12 +238,18 @@ def _render_disc(camera, c, n, radius, settings, kernel):
     return int(pc[0]), int(pr[0]), img, cov_total, cov_kept
 
 
+@lru_cache(maxsize=8)
+def _edge_radii(camera, settings):
+    rb = float(camera.rho_of_theta(np.radians(settings.blind_field_deg)))
+    rl = float(camera.rho_of_theta(np.radians(min(settings.lens_field_max_deg, 179.0))))
+    return rb, rl
+
+
 def _edge_distance_px(camera, uv, theta_deg, settings):
     W, H = camera.width, camera.height
     d_border = min(uv[0] + 0.5, W - 0.5 - uv[0], uv[1] + 0.5, H - 0.5 - uv[1])
-    rho = camera.rho_of_theta(np.radians(theta_deg))
-    rb = camera.rho_of_theta(np.radians(settings.blind_field_deg))
-    rl = camera.rho_of_theta(np.radians(min(settings.lens_field_max_deg, 179.0)))
+    rho = float(camera.rho_of_theta(np.radians(theta_deg)))
+    rb, rl = _edge_radii(camera, settings)
     d_blind = rho - rb
     d_lens = rl - rho if np.isfinite(rl) else np.inf
     return float(min(d_border, d_blind, d_lens)), float(d_border), float(d_blind), float(d_lens)
@@ -292,7 +303,12 @@ def spot_patches(camera, extrinsics: Extrinsics, temps_c: Sequence[float], omega
         T_bg = settings.ambient_c + float(g @ dir_B)
         L_bg = float(band_radiance(T_bg, settings.band_um))
         dL = float(L_t[k] + (1 - settings.emissivity) * L_bg - L_bg)
-        res = _render_disc(camera, X_C[k], n_C[k], radius, settings, kernel) if valid_all[k] else None
+        # a disc ~1 px across cannot reach the frame from a degree beyond the blind/lens edges
+        # or from 12 px beyond the sensor border: skip the ray tracing there
+        far = (not valid_all[k] or theta < settings.blind_field_deg - 1.0
+               or theta >= settings.lens_field_max_deg + 1.0
+               or not (-12 < uv[0] < W + 12 and -12 < uv[1] < H + 12))
+        res = None if far else _render_disc(camera, X_C[k], n_C[k], radius, settings, kernel)
         if res is None:
             truths.append(TargetTruth(k + 1, (float(uv[0]), float(uv[1])), theta, observed,
                                       "not_imaged", 0.0, 0.0, 0.0, float("nan")))
@@ -344,9 +360,19 @@ def _glint(rng, u, v, amp, sigma, H, W):
     return c0, r0, amp * 2 * np.pi * sigma**2 * np.outer(fv, fu)
 
 
+def _check_windows(windows, W, H):
+    out = []
+    for win in windows or ():
+        c0, r0, ww, hh = int(win.col0), int(win.row0), int(win.width), int(win.height)
+        if c0 < 0 or r0 < 0 or ww <= 0 or hh <= 0 or c0 + ww > W or r0 + hh > H:
+            raise ValueError(f"window {win!r} is not inside the {W}x{H} sensor")
+        out.append((win, r0, r0 + hh, c0, c0 + ww))
+    return out
+
+
 def render_frame(camera, extrinsics: Extrinsics, temps_c: Sequence[float], omega_x_deg: float,
                  omega_z_deg: float, settings: RenderSettings = RenderSettings(), seed: int = 0,
-                 windows=None) -> RenderedFrame:
+                 windows=None, windows_only: bool = False) -> RenderedFrame:
     """Render one frame for the table pose (omega_x_deg, omega_z_deg).
 
     camera: the TRUE camera model (e.g. ``TABLE2_TRUE_INTRINSICS``); extrinsics: the true mount and
@@ -354,24 +380,20 @@ def render_frame(camera, extrinsics: Extrinsics, temps_c: Sequence[float], omega
     ``settings.length_unit_m``); temps_c: one surface temperature per target (C); seed: the frame's
     temporal noise (and glints); the fixed pattern and defects belong to ``settings.sensor_seed``.
     windows: optional sequence of objects with col0, row0, width, height (e.g.
-    ``drivers.interfaces.Window``); their crops are returned in ``window_pixels``.
+    ``drivers.interfaces.Window``): their pixels are returned in ``window_pixels``. By default they
+    are crops of the full frame; with ``windows_only=True`` only the windows are rendered
+    (``pixels`` is None; several times faster): the same physics and fixed pattern, but the
+    temporal noise is drawn per window (seeded by seed and the window's origin), so it is a
+    different realisation of the same noise than the full frame's.
     """
     st = _static(camera, settings)
     H, W = camera.height, camera.width
+    wins = _check_windows(windows, W, H)
+    if windows_only and not wins:
+        raise ValueError("windows_only needs at least one window")
     rng = np.random.default_rng(seed)
     patches, truths = spot_patches(camera, extrinsics, temps_c, omega_x_deg, omega_z_deg, settings)
-    # background radiance: room (gradient over B directions) / blind centre / outside lens
-    R_C_B = camera_rotation(extrinsics, omega_x_deg, omega_z_deg)
-    w = (R_C_B @ np.asarray(settings.ambient_gradient_k, float)).astype(np.float32)
-    # g . (R_C_B^T ray) = (R_C_B g) . ray ; radiance by its Taylor series about ambient_c
-    dT = w[0] * st.rays[0] + w[1] * st.rays[1] + w[2] * st.rays[2]
-    L0, L1, L2 = _background_radiance(settings)
-    r = settings.responsivity_counts
-    signal = st.fixed_counts + st.w_scene * (np.float32(r * L0)
-                                             + dT * (np.float32(r * L1) + np.float32(0.5 * r * L2) * dT))
-    for p in patches:
-        if p is not None:
-            _add_patch(signal, p.col0, p.row0, p.counts.astype(np.float32))
+    adds = [(p.col0, p.row0, p.counts.astype(np.float32)) for p in patches if p is not None]
     if settings.glints_per_target:
         u0, v0 = float(camera.u0), float(camera.v0)
         for t, p in zip(truths, patches):
@@ -382,21 +404,44 @@ def render_frame(camera, extrinsics: Extrinsics, temps_c: Sequence[float], omega
                 jit = rng.normal(0.0, 8.0, 2)
                 gu, gv = u0 + f * (t.uv[0] - u0) + jit[0], v0 + f * (t.uv[1] - v0) + jit[1]
                 amp = settings.glint_relative * t.signal_peak_counts * rng.uniform(0.5, 1.0)
-                _add_patch(signal, *_glint(rng, gu, gv, amp, settings.glint_sigma_px, H, W))
-    counts = st.fpn_offset + st.fpn_gain * signal
+                adds.append(_glint(rng, gu, gv, amp, settings.glint_sigma_px, H, W))
+    # background radiance: room (gradient over B directions) / blind centre / outside lens
+    R_C_B = camera_rotation(extrinsics, omega_x_deg, omega_z_deg)
+    w = (R_C_B @ np.asarray(settings.ambient_gradient_k, float)).astype(np.float32)
+    L0, L1, L2 = _background_radiance(settings)
+    r = settings.responsivity_counts
     sigma = noise_sigma_counts(settings)
-    if sigma > 0:
-        counts += sigma * rng.standard_normal(counts.shape, dtype=np.float32)
-    np.rint(counts, out=counts)
-    np.clip(counts, 0, settings.saturation_counts, out=counts)
-    pix = counts.astype(np.uint16)
-    pix[st.dead] = 0
-    pix[st.hot[0], st.hot[1]] = np.minimum(st.hot[2], settings.saturation_counts)
+
+    def assemble(r0, r1, c0, c1, noise_rng):
+        sl = (slice(r0, r1), slice(c0, c1))
+        rays = st.rays[:, r0:r1, c0:c1]
+        # g . (R_C_B^T ray) = (R_C_B g) . ray ; radiance by its Taylor series about ambient_c
+        dT = w[0] * rays[0] + w[1] * rays[1] + w[2] * rays[2]
+        signal = st.fixed_counts[sl] + st.w_scene[sl] * (
+            np.float32(r * L0) + dT * (np.float32(r * L1) + np.float32(0.5 * r * L2) * dT))
+        for col0, row0, img in adds:
+            _add_patch(signal, col0 - c0, row0 - r0, img)
+        counts = st.fpn_offset[sl] + st.fpn_gain[sl] * signal
+        if sigma > 0:
+            counts += sigma * noise_rng.standard_normal(counts.shape, dtype=np.float32)
+        np.rint(counts, out=counts)
+        np.clip(counts, 0, settings.saturation_counts, out=counts)
+        pix = counts.astype(np.uint16)
+        for rows, cols, vals in ((st.dead[0], st.dead[1], np.zeros(len(st.dead[0]), int)), st.hot):
+            m = (rows >= r0) & (rows < r1) & (cols >= c0) & (cols < c1)
+            pix[rows[m] - r0, cols[m] - c0] = np.minimum(vals[m], settings.saturation_counts)
+        return pix
+
+    if windows_only:
+        frame = RenderedFrame(None, truths, float(omega_x_deg), float(omega_z_deg), int(seed))
+        for win, r0, r1, c0, c1 in wins:
+            frame.windows.append(win)
+            frame.window_pixels.append(assemble(r0, r1, c0, c1,
+                                                np.random.default_rng([int(seed), c0, r0])))
+        return frame
+    pix = assemble(0, H, 0, W, rng)
     frame = RenderedFrame(pix, truths, float(omega_x_deg), float(omega_z_deg), int(seed))
-    for win in windows or ():
-        c0, r0, ww, hh = int(win.col0), int(win.row0), int(win.width), int(win.height)
-        if c0 < 0 or r0 < 0 or ww <= 0 or hh <= 0 or c0 + ww > W or r0 + hh > H:
-            raise ValueError(f"window {win!r} is not inside the {W}x{H} sensor")
+    for win, r0, r1, c0, c1 in wins:
         frame.windows.append(win)
-        frame.window_pixels.append(pix[r0:r0 + hh, c0:c0 + ww].copy())
+        frame.window_pixels.append(pix[r0:r1, c0:c1].copy())
     return frame

@@ -167,3 +167,20 @@ def test_settings_are_validated():
 def test_temps_must_match_targets(cam, ext):
     with pytest.raises(ValueError, match="one temperature per target"):
         render_frame(cam, ext, (300.0,), *POSE)
+
+
+def test_windows_only_render_is_the_same_physics(cam, ext):
+    wins = [Window(int(t.uv[0]) - 10, int(t.uv[1]) - 10, 21, 21)
+            for t in render_frame(cam, ext, DEFAULT_TEMPS_C, *POSE).truth]
+    full = render_frame(cam, ext, DEFAULT_TEMPS_C, *POSE, seed=9, windows=wins)
+    only = render_frame(cam, ext, DEFAULT_TEMPS_C, *POSE, seed=9, windows=wins, windows_only=True)
+    again = render_frame(cam, ext, DEFAULT_TEMPS_C, *POSE, seed=9, windows=wins, windows_only=True)
+    assert only.pixels is None and len(only.window_pixels) == 3
+    sigma = noise_sigma_counts(RenderSettings())
+    for a, b, c in zip(full.window_pixels, only.window_pixels, again.window_pixels):
+        assert np.array_equal(b, c)                                   # deterministic
+        d = a.astype(float) - b
+        assert abs(d.mean()) < 0.5 and np.std(d) < 2.0 * sigma + 0.5  # only temporal noise differs
+        assert a.max() > 3000 and abs(int(a.max()) - int(b.max())) < 20
+    with pytest.raises(ValueError, match="at least one window"):
+        render_frame(cam, ext, DEFAULT_TEMPS_C, *POSE, windows_only=True)
