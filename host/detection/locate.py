@@ -145,7 +145,7 @@ def locate_default(img, config: DetectionConfig = DetectionConfig(), origin=(0, 
     """The station's detector. Candidates: a 7x7 white top-hat (removes the background, its
     gradient and the blind/lens edges) above ``detect_k_sigma`` noise sigmas. Each candidate: a
     robust plane fitted to a ring around a (2R+1)^2 window at the peak, subtracted; dead pixels in the
-    window repaired from their neighbours; centre = centroid of the background-free window, the
+    window (and hot pixels found as isolated spikes) repaired from their neighbours; centre = centroid of the background-free window, the
     window re-centred until it settles (or a Gaussian fit, ``refine="gaussian"``). Rejections:
     truncated by the window/sensor border, non-flat ring (blind/lens edge, a neighbour), saturated,
     hot pixel, merged, too faint; each with its reason."""
@@ -162,24 +162,43 @@ def locate_default(img, config: DetectionConfig = DetectionConfig(), origin=(0, 
     R, Wr = config.window_radius_px, config.ring_width_px
     nbox, DU, DV, RING = _ring_design(R, Wr)
     WIN = ~RING
-    ring_du, ring_dv = DU[RING].astype(float), DV[RING].astype(float)
     geo = config.geometry
     edge_px = config.spot_radius_px + geo.uncertainty_px
-    peaks, rejected = [], []
+    peaks, rejected, spikes = [], [], []
+
+    def is_spike(r, c):   # a single hot pixel: far above all 8 neighbours (a PSF spans > 2 px)
+        nb = th[max(r - 1, 0):r + 2, max(c - 1, 0):c + 2].copy()
+        nb[r - max(r - 1, 0), c - max(c - 1, 0)] = -np.inf
+        return th[r, c] > config.hot_pixel_ratio * max(float(nb.max()), sigma)
+
     for i in range(1, n):
         x, y, w, h, area = stats[i]
         sub = np.where(labels[y:y + h, x:x + w] == i, th[y:y + h, x:x + w], 0.0).astype(np.float32)
         k = int(np.argmax(sub))
         pr, pc = y + k // w, x + k % w
+        if is_spike(pr, pc):
+            rejected.append(Rejection(float(pc + c0), float(pr + r0), "hot_pixel"))
+            spikes.append((pr, pc))
+            continue
         maxima = (sub >= cv2.dilate(sub, _3X3)) & (sub > config.merged_peak_ratio * sub.max())
         mr, mc = np.nonzero(maxima)
-        far = np.maximum(np.abs(mr + y - pr), np.abs(mc + x - pc)) >= 2
-        if far.any():    # two or more separate maxima in one blob: merged spots
+        others = []
+        for a, b in zip(mr + y, mc + x):
+            if max(abs(a - pr), abs(b - pc)) < 2:
+                continue
+            if is_spike(a, b):
+                spikes.append((a, b))
+            else:
+                others.append((a, b))
+        if others:    # two or more separate maxima in one blob: merged spots
             rejected.append(Rejection(float(pc + c0), float(pr + r0), "merged"))
-            for a, b in zip(mr[far], mc[far]):
-                rejected.append(Rejection(float(b + x + c0), float(a + y + r0), "merged"))
+            for a, b in others:
+                rejected.append(Rejection(float(b + c0), float(a + r0), "merged"))
             continue
         peaks.append((pr, pc, int(area)))
+    spike_mask = np.zeros(ff.shape, bool)
+    if spikes:
+        spike_mask[tuple(np.array(spikes).T)] = True
     spots = []
     P = np.array([(p[0], p[1]) for p in peaks], float).reshape(-1, 2)
     for j, (pr, pc, area) in enumerate(peaks):
@@ -209,7 +228,7 @@ def locate_default(img, config: DetectionConfig = DetectionConfig(), origin=(0, 
             du, dv = DU[WIN].reshape(win.shape), DV[WIN].reshape(win.shape)
             plane = coef[0] + coef[1] * du + coef[2] * dv
             s = win - plane
-            dead = win <= 0.0
+            dead = (win <= 0.0) | spike_mask[cr - R:cr + R + 1, cc - R:cc + R + 1]
             if dead.any():
                 s = s.copy()
                 for (a, b) in zip(*np.nonzero(dead)):
@@ -234,10 +253,10 @@ def locate_default(img, config: DetectionConfig = DetectionConfig(), origin=(0, 
             neigh = s[R - 1:R + 2, R - 1:R + 2].copy()
             pk = float(neigh[1, 1])
             neigh[1, 1] = -np.inf
-            if (win >= config.saturation_counts).any():
-                reason = "saturated"
-            elif pk > 0 and pk > config.hot_pixel_ratio * max(float(neigh.max()), sigma):
+            if pk > 0 and pk > config.hot_pixel_ratio * max(float(neigh.max()), sigma):
                 reason = "hot_pixel"
+            elif (win[~dead] >= config.saturation_counts).any():
+                reason = "saturated"
             elif abs(geo.radial_px(u_c + ou, v_c + ov) - geo.blind_radius_px) < edge_px:
                 reason = "truncated_blind"
             elif abs(geo.radial_px(u_c + ou, v_c + ov) - geo.lens_radius_px) < edge_px:

@@ -205,3 +205,19 @@ def test_bad_input_is_rejected():
         detect(np.zeros((10, 10), np.uint16), "magic")
     with pytest.raises(ValueError, match="2-D"):
         detect(np.zeros((10,), np.uint16))
+
+
+def test_defective_pixels_inside_a_spot_window_are_repaired(cam, ext):
+    f = render_frame(cam, ext, DEFAULT_TEMPS_C, *POSE, RenderSettings.ideal(), seed=0)
+    ref = detect(f.pixels, "default", _pred(f), _cfg(cam)).matched()[1]
+    t = f.truth[0]
+    u, v = int(round(t.uv[0])), int(round(t.uv[1]))
+    px = f.pixels.copy()
+    px[v + 2, u - 2] = 0            # dead pixel on the spot's flank
+    px[v - 3, u + 3] = 15000        # hot pixel at the window's corner
+    res = detect(px, "default", _pred(f), _cfg(cam))
+    sp = res.matched()[1]
+    assert "repaired_pixel" in sp.flags
+    assert np.hypot(sp.u - ref.u, sp.v - ref.v) < 0.01
+    assert any(r.reason == "hot_pixel" and (r.u, r.v) == (u + 3, v - 3) for r in res.rejected)
+    assert sorted(res.matched()) == [1, 2, 3]
