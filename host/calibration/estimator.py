@@ -21,7 +21,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.optimize import least_squares
 
-from host.calibration.geometry import OFFSET_FORMS, R_P_B, rot_x, rot_y, rot_z
+from host.calibration.geometry import OFFSET_FORMS, R_C_P, R_P_B
 from host.calibration.models import EquidistantModel, ScaramuzzaModel
 from host.calibration.simulation import CalibrationGuess, Extrinsics, Observations
 from host.errors import InputError
@@ -34,6 +34,8 @@ ROBUST_LOSSES = ("soft_l1", "huber", "cauchy", "arctan")
 class CalibrationOptions:
     """How to calibrate. ``order`` is N of Eq. 11 (a0, a2..aN); ``fixed_z1`` the value of B_Z_D1;
     ``jacobian`` "analytic" or a scipy finite-difference scheme ("2-point", for comparison);
+    ``method`` scipy's "lm" (MINPACK, default) or "trf" for plain least squares (a robust loss
+    always uses "trf");
     ``robust_loss`` one of ROBUST_LOSSES or None (plain least squares, the paper's);
     ``robust_scale_px`` the loss's soft threshold in step 3 (step 1: ``robust_scale_step1_px``,
     larger because the ideal model does not fit exactly); points whose residual exceeds
@@ -48,6 +50,7 @@ class CalibrationOptions:
     offset_form: str = "printed"
     fixed_z1: float = 10.0
     jacobian: str = "analytic"
+    method: str = "lm"
     robust_loss: str | None = None
     robust_scale_px: float = 1.0
     robust_scale_step1_px: float = 10.0
@@ -136,10 +139,20 @@ def _points_in_camera(ex: Extrinsics, obs: Observations):
 
 def _points_in_camera_rpb(ex: Extrinsics, Rpb, target_idx0):
     """Eq. 3 for rows with table rotations ``Rpb`` (n,3,3) and 0-based target indices."""
-    Rcp = rot_y(np.radians(ex.beta_deg)) @ rot_x(np.radians(ex.alpha_deg)) @ rot_z(np.radians(ex.phi_deg))
+    Rcp = R_C_P(ex.alpha_deg, ex.beta_deg, ex.phi_deg)
     X_P = np.matmul(Rpb, np.asarray(ex.targets, float)[target_idx0][:, :, None])[:, :, 0]
     t = np.asarray(ex.camera_xyz, float)
     return (X_P - t) @ Rcp.T if ex.offset_form == "correct" else X_P @ Rcp.T - t
+
+
+def _rot(axis, w):
+    """R(axis, w) of Eqs. 4-5 for a scalar angle (radians); faster than geometry's array form."""
+    c, s = np.cos(w), np.sin(w)
+    if axis == "x":
+        return np.array([[1.0, 0.0, 0.0], [0.0, c, s], [0.0, -s, c]])
+    if axis == "y":
+        return np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _drot(axis, w):
@@ -218,7 +231,7 @@ class _Problem:
         o = 3 * self.K - 1
         al, be, ph = x[o:o + 3]
         t = x[o + 3:o + 6]
-        Ry, Rx, Rz = rot_y(be), rot_x(al), rot_z(ph)
+        Ry, Rx, Rz = _rot("y", be), _rot("x", al), _rot("z", ph)
         Rcp = Ry @ Rx @ Rz
         tg = np.empty(3 * self.K)
         tg[self._free_cols] = x[:o]
@@ -272,13 +285,13 @@ def _solve(prob: _Problem, x0, opt: CalibrationOptions, loss=None, f_scale=1.0):
     fun = prob.fun if analytic else prob.residual_only
     # max_nfev counts Jacobian evaluations too for finite differences: scale it alike
     nfev = opt.max_nfev if analytic else opt.max_nfev * (prob.nx + 1)
-    if loss is None:
+    if loss is None and opt.method == "lm":
         res = least_squares(fun, x0, jac=jac, method="lm", x_scale="jac", ftol=opt.ftol,
                             xtol=opt.xtol, gtol=opt.gtol, max_nfev=nfev)
     else:   # trf's gtol is on the scaled gradient norm, not a cosine: keep it tight
-        res = least_squares(fun, x0, jac=jac, method="trf", x_scale="jac", loss=loss,
-                            f_scale=f_scale, ftol=opt.ftol, xtol=opt.xtol, gtol=1e-10,
-                            max_nfev=nfev)
+        res = least_squares(fun, x0, jac=jac, method="trf", x_scale="jac",
+                            loss="linear" if loss is None else loss, f_scale=f_scale,
+                            ftol=opt.ftol, xtol=opt.xtol, gtol=1e-10, max_nfev=nfev)
     r = prob.fun(res.x)
     history = list(prob.jac_costs) + [float(r @ r)]
     if opt.jacobian != "analytic":
@@ -393,6 +406,8 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
         raise InputError(f"must be one of {OFFSET_FORMS}", field="offset_form", value=opt.offset_form)
     if opt.robust_loss is not None and opt.robust_loss not in ROBUST_LOSSES:
         raise InputError(f"must be one of {ROBUST_LOSSES}", field="robust_loss", value=opt.robust_loss)
+    if opt.method not in ("lm", "trf"):
+        raise InputError("must be 'lm' or 'trf'", field="method", value=opt.method)
     if opt.order < 2:
         raise InputError("polynomial order N must be >= 2", field="order", value=opt.order)
     targets0 = np.asarray(guess.targets, float)

@@ -1,0 +1,153 @@
+"""Calibration core benchmarks: prints the issue-2 acceptance figures.
+
+    .venv/bin/python bench/bench_calibration.py            # everything (Fig. 8: 20 x 200 runs)
+    .venv/bin/python bench/bench_calibration.py --quick    # Fig. 8 with 20 runs per level
+
+1. noise-free Table 2 data: relative error of the recovered intrinsics, MRE;
+2. speed: median time of one full three-step calibration of the Table 2 set (665 points), with
+   the analytic Jacobian and, in the same run, the same solve with scipy's finite-difference
+   Jacobian (same method 'lm' = MINPACK; and scipy's default 'trf' + '2-point' for reference);
+3. Fig. 8: mean optimal RRE vs the limit sigma sqrt(p/(2n)) at every sigma, converged runs, time
+   (process pool of --workers, default 2);
+4. OCamCalib files: project vs exact world2cam (px) and unproject vs cam2world over the image.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests" / "calibration"))
+
+from host.calibration.estimator import CalibrationOptions, calibrate  # noqa: E402
+from host.calibration.fig8 import parse_sigmas, run_fig8  # noqa: E402
+from host.calibration.models import TABLE2_TRUE_INTRINSICS  # noqa: E402
+from host.calibration.obsio import load_model  # noqa: E402
+from host.calibration.simulation import simulate  # noqa: E402
+
+
+def bench_noise_free():
+    _, clean = simulate(0.0, 0)
+    res = calibrate(clean)
+    rel = np.abs(res.intrinsics.params / TABLE2_TRUE_INTRINSICS.params - 1.0)
+    print("== noise-free Table 2 data")
+    for name, r in zip(res.intrinsics.param_names, rel):
+        print(f"   {name:>3}: relative error {r:.2e}")
+    print(f"   max relative error {rel.max():.2e} (goal <= 1e-6), MRE {res.mre_px:.2e} px "
+          f"(goal < 1e-6), converged {res.converged}")
+    return rel.max() <= 1e-6 and res.mre_px < 1e-6
+
+
+def _median_time(obs, options, repeats):
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        res = calibrate(obs, options=options)
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts), res
+
+
+def bench_speed(repeats: int, seeds: int):
+    print("== speed: one full three-step calibration of the Table 2 set")
+    calibrate(simulate(0.0, 0)[1])   # warm-up (imports, caches)
+    ok = True
+    cases = [("noise-free", simulate(0.0, 0)[1])] + [
+        (f"sigma 1 px seed {s}", simulate(1.0, 1000 + s)[0]) for s in range(seeds)]
+    rows = []
+    for label, obs in cases:
+        ta, ra = _median_time(obs, CalibrationOptions(), repeats)
+        tf, rf = _median_time(obs, CalibrationOptions(jacobian="2-point"), max(1, repeats // 3))
+        rows.append((label, len(obs), ta, tf, ra, rf))
+    print(f"   {'data':<20} {'n':>4} {'analytic ms':>12} {'2-point lm ms':>14} {'ratio':>6} "
+          f"{'same MRE':>9}")
+    for label, n, ta, tf, ra, rf in rows:
+        same = abs(ra.mre_px - rf.mre_px) <= 1e-6 * max(1.0, ra.mre_px)
+        print(f"   {label:<20} {n:>4} {1e3 * ta:>12.1f} {1e3 * tf:>14.1f} {tf / ta:>6.1f} {str(same):>9}")
+    med_a = statistics.median(r[2] for r in rows)
+    med_f = statistics.median(r[3] for r in rows)
+    print(f"   median over the data sets: analytic {1e3 * med_a:.1f} ms (goal <= 30 ms), "
+          f"finite-difference (same MINPACK 'lm' solve) {1e3 * med_f:.1f} ms, ratio "
+          f"{med_f / med_a:.1f}x (goal >= 20x)")
+    ok &= med_a <= 0.030
+    # scipy's default least_squares configuration (method 'trf', jac '2-point') on the same data
+    obs = cases[1][1] if len(cases) > 1 else cases[0][1]
+    tt, rt = _median_time(obs, CalibrationOptions(jacobian="2-point", method="trf"), 1)
+    tta, _ = _median_time(obs, CalibrationOptions(method="trf"), max(1, repeats // 3))
+    ta, _ = _median_time(obs, CalibrationOptions(), repeats)
+    print(f"   scipy's default method 'trf' on {cases[1][0] if len(cases) > 1 else 'noise-free'}: "
+          f"'2-point' {1e3 * tt:.0f} ms, analytic {1e3 * tta:.0f} ms (ratio {tt / tta:.1f}x); "
+          f"'trf' + '2-point' is {tt / ta:.0f}x the analytic 'lm' solve ({1e3 * ta:.1f} ms)")
+    return ok, med_a, med_f
+
+
+def bench_fig8(runs: int, workers: int, sigmas: str):
+    sig = parse_sigmas(sigmas)
+    print(f"== Fig. 8: {len(sig)} levels x {runs} runs, {workers} worker processes")
+    table = run_fig8(sig, runs=runs, seed=0, workers=workers)
+    print(f"   n = {table['n_points']} points, p = {table['p']} parameters")
+    print(f"   {'sigma':>5} {'optimal':>8} {'prelim':>8} {'limit':>8} {'ratio':>6} {'conv':>7} "
+          f"{'med ms':>7}")
+    ok = True
+    for i, s in enumerate(table["sigmas"]):
+        ratio = table["ratio_to_limit"][i]
+        conv = table["converged"][i]
+        ok &= abs(ratio - 1.0) <= 0.05 and conv == runs
+        print(f"   {s:>5.2f} {table['rre_optimal'][i]:>8.4f} {table['rre_preliminary'][i]:>8.4f} "
+              f"{table['rre_limit'][i]:>8.4f} {ratio:>6.3f} {conv:>3}/{runs:<3} "
+              f"{1e3 * table['median_calibration_s'][i]:>7.1f}")
+    worst = max(abs(r - 1.0) for r in table["ratio_to_limit"])
+    print(f"   worst |ratio - 1| = {worst:.3f} (goal <= 0.05); all converged: "
+          f"{all(c == runs for c in table['converged'])}; total {table['total_time_s']:.1f} s "
+          f"(goal <= 180 s for 20 x 200 on 2 cores)")
+    return ok, table
+
+
+def bench_ocam():
+    from calib_reference import OCAM_FILES, image_grid, ocam_cam2world, ocam_world2cam_exact
+
+    print("== OCamCalib files: ours vs OCamCalib's exact world2cam / cam2world over the image")
+    ok = True
+    for f in OCAM_FILES:
+        m = load_model(f)
+        uv = image_grid(m.width, m.height, 41)
+        args = (m.ss, m.xc, m.yc, m.c, m.d, m.e)
+        rays = ocam_cam2world(uv[:, ::-1], *args)
+        e_un = float(np.max(np.abs(m.unproject(uv) - rays)))
+        ref = ocam_world2cam_exact(rays, *args)
+        ours = m.project(rays)[0]
+        okr = np.isfinite(ref).all(1)
+        e_pr = float(np.max(np.abs(ours[okr][:, ::-1] - ref[okr])))
+        ok &= e_pr < 1e-6 and e_un < 1e-9
+        print(f"   {f.name[:48]:<48} {m.width}x{m.height}: project {e_pr:.1e} px (goal 1e-6), "
+              f"unproject {e_un:.1e} (goal 1e-9), {okr.sum()} pixels")
+    return ok
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="Fig. 8 with 20 runs per level")
+    ap.add_argument("--runs", type=int, default=None, help="Fig. 8 runs per level (default 200)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--sigmas", default="0.1:2.0:0.1")
+    ap.add_argument("--repeats", type=int, default=9, help="timing repeats per data set")
+    ap.add_argument("--seeds", type=int, default=6, help="noisy data sets in the speed test")
+    ap.add_argument("--no-fig8", action="store_true")
+    a = ap.parse_args(argv)
+    runs = a.runs or (20 if a.quick else 200)
+    results = {"noise-free": bench_noise_free()}
+    results["speed <= 30 ms"], _, _ = bench_speed(a.repeats, a.seeds)
+    results["ocamcalib"] = bench_ocam()
+    if not a.no_fig8:
+        results["fig8"], _ = bench_fig8(runs, a.workers, a.sigmas)
+    print("== summary: " + ", ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in results.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
