@@ -1,0 +1,87 @@
+"""`irhs report`: regenerate a run's or a batch's reports from the results store."""
+NAME = "report"
+HELP = "render a unit's certificate (or a batch report) and records from the stored results"
+DESCRIPTION = (
+    "Render the reports of a stored run (RUN_ID, or the path of a run directory) or of a batch "
+    "(--batch BATCH_ID) from what the station stored: the run directories and the SQLite results "
+    "database, opened read-only. Run formats: html, pdf (the certificate), json (report.json for "
+    "the MES plus coefficients.json, the station's RESULT.json), junit (junit.xml), csv "
+    "(measurements.csv), ocam (OCamCalib calib_results.txt). Batch formats: html, pdf, json, "
+    "junit, csv. Files go into the run directory (a batch: <runs_dir>/batches/<BATCH_ID>/) unless "
+    "--out is given; their paths are printed, one per line.")
+
+
+def add_arguments(parser):
+    parser.add_argument("run_id", nargs="?", metavar="RUN_ID", help="the run to report on")
+    parser.add_argument("--batch", metavar="BATCH_ID", help="report on a batch instead of one run")
+    parser.add_argument("--format", metavar="LIST",
+                        help="comma-separated formats (default: every format: "
+                             "html,pdf,json,junit,csv,ocam for a run, html,pdf,json,junit,csv "
+                             "for a batch)")
+    parser.add_argument("--config", default="station_config/sim.yaml", metavar="YAML",
+                        help="station config naming runs_dir and the database "
+                             "(default station_config/sim.yaml)")
+    parser.add_argument("--db", metavar="SQLITE", help="results database (default: the config's "
+                                                       "station.database)")
+    parser.add_argument("--runs-dir", metavar="DIR", help="run directories (default: the config's "
+                                                          "station.runs_dir)")
+    parser.add_argument("--control-limits", metavar="FILE",
+                        help="batch control-chart limits, YAML {quantity: {centre, lcl, ucl}}")
+    parser.add_argument("--out", metavar="DIR", help="write here instead of the run/batch directory")
+
+
+def _locations(args):
+    from pathlib import Path
+
+    from host.errors import InputError
+
+    if args.db and args.runs_dir:
+        return Path(args.db), Path(args.runs_dir)
+    from host.station.config import load_config
+
+    try:
+        st = load_config(args.config, check_drivers=False).config.station
+    except InputError:
+        if args.db or args.runs_dir:  # one given: the other defaults next to it
+            db = Path(args.db) if args.db else Path(args.runs_dir) / "station.sqlite"
+            return db, Path(args.runs_dir) if args.runs_dir else db.parent
+        raise
+    return Path(args.db or st.database), Path(args.runs_dir or st.runs_dir)
+
+
+def run(args) -> int:
+    import sys
+
+    from host.errors import InputError
+    from reports import generate as g
+
+    if bool(args.run_id) == bool(args.batch):
+        raise InputError("give either RUN_ID or --batch BATCH_ID (exactly one)", field="RUN_ID",
+                         value=args.run_id or None)
+    db, runs_dir = _locations(args)
+    if args.batch:
+        formats = g.parse_formats(args.format, g.BATCH_FORMATS) if args.format else list(g.BATCH_FORMATS)
+        written = g.render_batch(args.batch, db, runs_dir, formats,
+                                 g.load_control_limits(args.control_limits), args.out)
+    else:
+        if args.control_limits:
+            raise InputError("control limits are for batch reports", field="--control-limits",
+                             value=args.control_limits)
+        formats = g.parse_formats(args.format, g.RUN_FORMATS) if args.format else list(g.RUN_FORMATS)
+        from reports.source import open_db, resolve_run_dir
+
+        conn = open_db(db) if db.is_file() else None
+        try:
+            run_dir = resolve_run_dir(conn, args.run_id, runs_dir)
+        finally:
+            if conn is not None:
+                conn.close()
+        written = g.render_run(run_dir, formats, db if db.is_file() else None, args.out)
+    for f in formats:
+        paths = written.get(f, [])
+        if not paths:
+            print(f"irhs report: {f}: not written (its data is not stored for this run)",
+                  file=sys.stderr)
+        for p in paths:
+            print(p)
+    return 0

@@ -1,0 +1,188 @@
+"""Render and write the reports of a stored run or batch: the API the station and ``irhs report``
+call. Everything is read from disk (run directory + read-only SQLite); outputs are written
+atomically into the run directory (or ``<runs_dir>/batches/<batch_id>/`` for a batch).
+
+    render_run(run_dir, formats, db_path=None)          -> {format: [paths]}
+    render_batch(batch_id, db_path, runs_dir, formats)  -> {format: [paths]}
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from host.errors import InputError
+from reports import export
+from reports.batch import build_batch_document, parse_control_limits
+from reports.document import render_html, render_pdf
+from reports.source import (RunData, batch_row, batch_run_rows, load_run, measurement_rows,
+                            open_db, resolve_run_dir, upload_rows)
+from reports.unit import build_unit_document, verdict_of
+
+RUN_FORMATS = ("html", "pdf", "json", "junit", "csv", "ocam")
+BATCH_FORMATS = ("html", "pdf", "json", "junit", "csv")
+
+#: output file names (in the run directory / the batch directory)
+RUN_FILES = {"html": ("report.html",), "pdf": ("report.pdf",),
+             "json": ("report.json", "coefficients.json"), "junit": ("junit.xml",),
+             "csv": ("measurements.csv",), "ocam": ("calib_results.txt",)}
+BATCH_FILES = {"html": ("batch_report.html",), "pdf": ("batch_report.pdf",),
+               "json": ("batch.json",), "junit": ("junit.xml",), "csv": ("measurements.csv",)}
+
+
+def parse_formats(text: str, allowed: tuple[str, ...], field: str = "--format") -> list[str]:
+    """'html,pdf' -> ['html', 'pdf']; InputError naming an unknown format."""
+    out = []
+    for f in (x.strip().lower() for x in text.split(",")):
+        if not f:
+            continue
+        if f not in allowed:
+            raise InputError(f"unknown format; choose from {','.join(allowed)}", field=field, value=f)
+        if f not in out:
+            out.append(f)
+    if not out:
+        raise InputError("no format given", field=field, value=text)
+    return out
+
+
+def _write(path: Path, data: str | bytes) -> Path:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data.encode("utf-8") if isinstance(data, str) else data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def _record_measurement_rows(data: RunData) -> list[dict]:
+    rec = data.record
+    return [{"batch_id": rec.batch_id, "run_id": rec.run_id, "serial": rec.dut_id, "step": s.name,
+             "name": m.name, "value": m.value, "units": m.units, "low": m.low, "high": m.high,
+             "marginal_low": m.marginal_low, "marginal_high": m.marginal_high,
+             "marginal": m.marginal, "outcome": m.outcome.value}
+            for s in rec.steps for m in s.measurements]
+
+
+def render_run(run_dir: str | Path, formats=RUN_FORMATS, db_path: str | Path | None = None,
+               out_dir: str | Path | None = None) -> dict[str, list[Path]]:
+    """Write the reports of the run stored in ``run_dir`` (into it, or ``out_dir``). The database,
+    when given and present, adds the upload rows; everything else comes from the run directory.
+    A format whose data is not stored (ocam without a result.json) is skipped, not an error."""
+    data = load_run(run_dir)
+    out = Path(out_dir) if out_dir else data.run_dir
+    out.mkdir(parents=True, exist_ok=True)
+    db = open_db(db_path) if db_path is not None and Path(db_path).is_file() else None
+    written: dict[str, list[Path]] = {}
+    try:
+        ups = upload_rows(db, data.record.run_id) if db is not None else []
+        doc = None
+        for f in formats:
+            if f in ("html", "pdf") and doc is None:
+                doc = build_unit_document(data, ups)
+            if f == "html":
+                written[f] = [_write(out / "report.html", render_html(doc))]
+            elif f == "pdf":
+                written[f] = [_write(out / "report.pdf", render_pdf(doc))]
+            elif f == "json":
+                paths = [_write(out / "report.json",
+                                export.report_json(data, verdict_of(data.record).lines))]
+                if data.ok("result"):
+                    paths.append(_write(out / "coefficients.json", data.bytes_of("result")))
+                written[f] = paths
+            elif f == "junit":
+                written[f] = [_write(out / "junit.xml", export.junit_xml(data))]
+            elif f == "csv":
+                rows = (measurement_rows(db, [data.record.run_id]) if db is not None else [])
+                written[f] = [_write(out / "measurements.csv",
+                                     export.measurements_csv(rows or _record_measurement_rows(data)))]
+            elif f == "ocam":
+                if data.ok("result"):
+                    txt, _err = export.ocam_txt(data.text("result"), str(data.run_dir / "result.json"))
+                    written[f] = [_write(out / "calib_results.txt", txt)]
+                else:
+                    written[f] = []
+            else:
+                raise InputError("unknown format", field="--format", value=f)
+    finally:
+        if db is not None:
+            db.close()
+    return written
+
+
+def load_control_limits(path: str | Path | None) -> dict:
+    """A control-limits file (YAML or JSON; see :mod:`reports.batch`), or {} for None."""
+    if path is None:
+        return {}
+    import yaml
+
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError("no such file", path=str(p)) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read: {exc}", path=str(p)) from exc
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise InputError(f"not valid YAML/JSON: {exc}", path=str(p)) from exc
+    return parse_control_limits(data, str(p))
+
+
+def batch_dir(runs_dir: str | Path, batch_id: str) -> Path:
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in batch_id)
+    return Path(runs_dir) / "batches" / safe
+
+
+def render_batch(batch_id: str, db_path: str | Path, runs_dir: str | Path, formats=BATCH_FORMATS,
+                 control_limits: dict | None = None,
+                 out_dir: str | Path | None = None) -> dict[str, list[Path]]:
+    """Write the batch's reports into ``<runs_dir>/batches/<batch_id>/`` (or ``out_dir``)."""
+    db = open_db(db_path)
+    try:
+        brow = batch_row(db, batch_id)
+        rows = batch_run_rows(db, batch_id)
+        runs = [load_run(resolve_run_dir(db, r["run_id"], runs_dir)) for r in rows]
+        meas = measurement_rows(db, [r["run_id"] for r in rows])
+    finally:
+        db.close()
+    out = Path(out_dir) if out_dir else batch_dir(runs_dir, batch_id)
+    out.mkdir(parents=True, exist_ok=True)
+    written: dict[str, list[Path]] = {}
+    doc = None
+    for f in formats:
+        if f in ("html", "pdf") and doc is None:
+            doc = build_batch_document(batch_id, brow, runs, control_limits)
+        if f == "html":
+            written[f] = [_write(out / "batch_report.html", render_html(doc))]
+        elif f == "pdf":
+            written[f] = [_write(out / "batch_report.pdf", render_pdf(doc))]
+        elif f == "junit":
+            written[f] = [_write(out / "junit.xml", export.junit_xml_batch(batch_id, runs))]
+        elif f == "csv":
+            written[f] = [_write(out / "measurements.csv", export.measurements_csv(meas))]
+        elif f == "json":
+            written[f] = [_write(out / "batch.json", batch_json(batch_id, runs))]
+        else:
+            raise InputError(f"not a batch format; choose from {','.join(BATCH_FORMATS)}",
+                             field="--format", value=f)
+    return written
+
+
+def batch_json(batch_id: str, runs: list[RunData]) -> str:
+    """A batch summary for the MES: per unit the verdict, cause, MREs and the record path."""
+    units = []
+    for d in runs:
+        r = d.record
+        m = r.measurement("fit_mre_px")
+        v = r.measurement("verify_mre_px")
+        units.append({"serial": r.dut_id, "run_id": r.run_id,
+                      "outcome": r.outcome.value if r.outcome else None,
+                      "cause": [] if r.outcome and r.outcome.value == "PASS" else verdict_of(r).lines,
+                      "fit_mre_px": m.value if m else None, "verify_mre_px": v.value if v else None,
+                      "record": str(d.run_dir / "record.json")})
+    n_pass = sum(1 for u in units if u["outcome"] == "PASS")
+    return json.dumps({"schema": "irhs.batch_report/1", "batch_id": batch_id, "n_units": len(units),
+                       "n_pass": n_pass, "yield": n_pass / len(units) if units else None,
+                       "units": units}, indent=2) + "\n"

@@ -1,0 +1,226 @@
+"""Report figures (matplotlib, Agg, no pyplot global state): each function returns PNG bytes.
+
+Shapes follow the paper: control-point coverage (Fig. 11), reprojection errors per target
+(Fig. 12), cost J per iteration (Fig. 10), MRE per unit (Fig. 13).
+"""
+from __future__ import annotations
+
+import io
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
+
+DPI = 100
+_TARGET_COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown")
+
+
+def _colour(t: int) -> str:
+    return _TARGET_COLOURS[(int(t) - 1) % len(_TARGET_COLOURS)]
+
+
+def _new(w_in=7.0, h_in=4.2, ncols=1, nrows=1, **kw):
+    fig = Figure(figsize=(w_in, h_in), dpi=DPI)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, ncols, squeeze=False, **kw)
+    return fig, axes
+
+
+def _png(fig) -> bytes:
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=DPI)
+    return buf.getvalue()
+
+
+def coverage(uv, target, width, height, blind_contour=None, edge_contour=None,
+             holdout_uv=None) -> bytes:
+    """Fig. 11: every control point on the sensor, per target, with the blind centre drawn."""
+    fig, ax = _new(7.0, 5.6)
+    ax = ax[0, 0]
+    ax.add_patch(Rectangle((-0.5, -0.5), width, height, fill=False, lw=1.0, ec="k"))
+    for t in np.unique(target):
+        m = target == t
+        ax.plot(uv[m, 0], uv[m, 1], ".", ms=2.5, color=_colour(t), label=f"target {int(t)} ({m.sum()})")
+    if holdout_uv is not None and len(holdout_uv):
+        ax.plot(holdout_uv[:, 0], holdout_uv[:, 1], "x", ms=3, color="k", lw=0.5,
+                label=f"held-out ({len(holdout_uv)})")
+    if blind_contour is not None:
+        ax.plot(blind_contour[:, 0], blind_contour[:, 1], "k--", lw=1.2, label="blind centre (30 deg)")
+    if edge_contour is not None:
+        ax.plot(edge_contour[:, 0], edge_contour[:, 1], ":", color="grey", lw=1.0, label="90 deg field")
+    ax.set_xlim(-10, width + 10)
+    ax.set_ylim(height + 10, -10)           # v (row) grows downwards, as in the image
+    ax.set_aspect("equal")
+    ax.set_xlabel("u (column, px)")
+    ax.set_ylabel("v (row, px)")
+    ax.legend(fontsize=7, loc="upper right", framealpha=0.8)
+    return _png(fig)
+
+
+def residual_scatter(res, target, title_suffix="") -> bytes:
+    """Fig. 12: reprojection error (du, dv) scatter, one panel per target, equal scales."""
+    ts = [int(t) for t in np.unique(target)]
+    fig, axes = _new(2.6 * max(len(ts), 1) + 0.6, 3.0, ncols=max(len(ts), 1), sharex=True, sharey=True)
+    lim = float(np.nanpercentile(np.abs(res), 99.5)) * 1.15 if len(res) else 1.0
+    lim = max(lim, 1e-3)
+    for ax, t in zip(axes[0], ts):
+        m = target == t
+        r = res[m]
+        ax.plot(r[:, 0], r[:, 1], ".", ms=2.5, color=_colour(t))
+        mre = float(np.sqrt(np.nansum(r * r) / max(np.isfinite(r).sum(), 1)))
+        ax.set_title(f"target {t}: n={m.sum()}, MRE {mre:.3f} px{title_suffix}", fontsize=8)
+        ax.axhline(0, color="grey", lw=0.5)
+        ax.axvline(0, color="grey", lw=0.5)
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
+        ax.set_aspect("equal")
+        ax.set_xlabel("du (px)")
+    axes[0, 0].set_ylabel("dv (px)")
+    return _png(fig)
+
+
+def cost_history(step1, step3) -> bytes:
+    """Fig. 10: cost J per iteration; step 1 (ideal model), step 2 (linear polynomial init, the
+    jump), step 3 (full model)."""
+    fig, ax = _new(7.0, 3.4)
+    ax = ax[0, 0]
+    s1 = np.asarray(step1, float)
+    s3 = np.asarray(step3, float)
+    x1 = np.arange(len(s1))
+    x3 = np.arange(len(s3)) + len(s1)
+    if len(s1):
+        ax.semilogy(x1, s1, "o-", ms=3, label="step 1: preliminary (ideal model)")
+    if len(s3):
+        ax.semilogy(x3, s3, "s-", ms=3, color="tab:red", label="step 3: optimal (polynomial model)")
+    if len(s1) and len(s3):
+        ax.axvline(len(s1) - 0.5, color="grey", ls="--", lw=0.8)
+        ax.annotate("step 2: polynomial init", (len(s1) - 0.5, float(np.nanmax(np.r_[s1, s3]))),
+                    fontsize=7, ha="center", va="top", rotation=90, color="grey")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("cost J")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+    return _png(fig)
+
+
+def residual_vs_field(field_deg, norm, target, bins=None) -> bytes:
+    """Residual magnitude against field angle, per target, with the RMS per bin."""
+    fig, ax = _new(7.0, 3.4)
+    ax = ax[0, 0]
+    for t in np.unique(target):
+        m = target == t
+        ax.plot(field_deg[m], norm[m], ".", ms=2.5, alpha=0.6, color=_colour(t), label=f"target {int(t)}")
+    if bins is not None and len(bins[0]):
+        ax.plot(bins[0], bins[1], "k-o", ms=3, lw=1.2, label="RMS per 5 deg")
+    ax.set_xlabel("field angle (deg)")
+    ax.set_ylabel("|residual| (px)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    return _png(fig)
+
+
+def thermal(series: list[tuple[str, np.ndarray, np.ndarray, np.ndarray | None]],
+            stable_after_s=None) -> bytes:
+    """Heater stabilisation: supply power (and spot intensity where imaged) against time, one
+    curve per heater. ``series``: (label, time_s, power_w, intensity or None)."""
+    has_int = any(s[3] is not None and np.isfinite(s[3]).any() for s in series)
+    fig, axes = _new(7.0, 4.6 if has_int else 3.0, nrows=2 if has_int else 1, sharex=True)
+    for i, (label, t, p, inten) in enumerate(series):
+        c = _TARGET_COLOURS[i % len(_TARGET_COLOURS)]
+        axes[0, 0].plot(t, p, "-", color=c, lw=1.2, label=label)
+        if has_int and inten is not None and np.isfinite(inten).any():
+            ok = np.isfinite(inten)
+            ref = np.nanmax(np.abs(inten[ok])) or 1.0
+            axes[1, 0].plot(t[ok], inten[ok] / ref, "-", color=c, lw=1.2, label=label)
+    axes[0, 0].set_ylabel("supply power (W)")
+    axes[0, 0].legend(fontsize=7)
+    axes[0, 0].grid(True, alpha=0.3)
+    if has_int:
+        axes[1, 0].set_ylabel("spot intensity (rel.)")
+        axes[1, 0].grid(True, alpha=0.3)
+    for ax in axes[:, 0]:
+        if stable_after_s is not None:
+            ax.axvline(float(stable_after_s), color="k", ls="--", lw=0.8)
+    axes[-1, 0].set_xlabel("time since heaters on (s)"
+                           + (f"; dashed: stable after {float(stable_after_s):.0f} s"
+                              if stable_after_s is not None else ""))
+    return _png(fig)
+
+
+def verification(err_uv, target, ang_err_arcsec, mre_px=None) -> bytes:
+    """Held-out poses: unit reprojection error vectors per target and the angular errors."""
+    fig, axes = _new(7.5, 3.3, ncols=2)
+    ax, ah = axes[0]
+    for t in np.unique(target):
+        m = target == t
+        ax.plot(err_uv[m, 0], err_uv[m, 1], ".", ms=3, color=_colour(t), label=f"target {int(t)}")
+    lim = max(float(np.nanpercentile(np.abs(err_uv), 99.5)) * 1.15, 1e-3) if len(err_uv) else 1.0
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
+    ax.axhline(0, color="grey", lw=0.5)
+    ax.axvline(0, color="grey", lw=0.5)
+    ax.set_xlabel("u_meas - u_unit (px)")
+    ax.set_ylabel("v_meas - v_unit (px)")
+    ax.set_title("unit world2cam" + (f": MRE {mre_px:.3f} px" if mre_px is not None else ""), fontsize=8)
+    ax.legend(fontsize=6)
+    a = np.asarray(ang_err_arcsec, float)
+    a = a[np.isfinite(a)]
+    if len(a):
+        ah.hist(a, bins=min(30, max(5, len(a) // 4)), color="tab:blue", alpha=0.8)
+        ah.set_title(f"unit cam2world: RMS {np.sqrt(np.mean(a * a)):.1f} arcsec", fontsize=8)
+    ah.set_xlabel("angular error (arcsec)")
+    ah.set_ylabel("points")
+    return _png(fig)
+
+
+def mre_per_unit(serials, mre, ok, limit=None, mean=None) -> bytes:
+    """Fig. 13: MRE per unit, bars coloured by verdict, the limit and the batch mean."""
+    fig, ax = _new(max(5.0, 0.55 * len(serials) + 2.5), 3.4)
+    ax = ax[0, 0]
+    x = np.arange(len(serials))
+    vals = np.array([np.nan if v is None else v for v in mre], float)
+    ax.bar(x, np.nan_to_num(vals), color=["tab:green" if o else "tab:red" for o in ok])
+    if limit is not None:
+        ax.axhline(limit, color="tab:red", ls="--", lw=1, label=f"limit {limit:g} px")
+    if mean is not None and np.isfinite(mean):
+        ax.axhline(mean, color="k", ls=":", lw=1, label=f"mean {mean:.3f} px")
+    ax.set_xticks(x)
+    ax.set_xticklabels(serials, rotation=45, ha="right", fontsize=7)
+    ax.set_ylabel("MRE (px)")
+    if limit is not None or mean is not None:
+        ax.legend(fontsize=7)
+    ax.grid(True, axis="y", alpha=0.3)
+    return _png(fig)
+
+
+def control_chart(name, serials, values, centre, lcl, ucl, spec_low=None, spec_high=None) -> bytes:
+    """A control chart of one quantity over the batch's units (in run order)."""
+    fig, ax = _new(7.0, 2.2)
+    ax = ax[0, 0]
+    x = np.arange(len(serials))
+    v = np.array([np.nan if a is None else a for a in values], float)
+    out = np.zeros(len(v), bool)
+    if lcl is not None:
+        out |= v < lcl
+    if ucl is not None:
+        out |= v > ucl
+    ax.plot(x, v, "-", color="tab:blue", lw=0.8)
+    ax.plot(x[~out], v[~out], "o", color="tab:blue", ms=4)
+    ax.plot(x[out], v[out], "o", color="tab:red", ms=5)
+    if centre is not None and np.isfinite(centre):
+        ax.axhline(centre, color="k", lw=0.8)
+    for lim, lab in ((lcl, "LCL"), (ucl, "UCL")):
+        if lim is not None:
+            ax.axhline(lim, color="tab:orange", ls="--", lw=0.9)
+            ax.annotate(lab, (len(x) - 0.5, lim), fontsize=6, color="tab:orange", va="bottom")
+    for lim in (spec_low, spec_high):
+        if lim is not None:
+            ax.axhline(lim, color="tab:red", ls=":", lw=0.9)
+    ax.set_xticks(x)
+    ax.set_xticklabels(serials, rotation=45, ha="right", fontsize=6)
+    ax.set_ylabel(name, fontsize=8)
+    ax.grid(True, alpha=0.3)
+    return _png(fig)

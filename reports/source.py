@@ -1,0 +1,196 @@
+"""Read-only access to what the station stored: the SQLite results database and run directories.
+
+Reports are rendered from these files only, never from in-memory station state. The database is
+opened read-only (``file:...?mode=ro``), so rendering a report can never change the store; a run
+directory is read through :func:`load_run`, which checks every attachment's sha256 against the
+record before trusting it (docs/RECORD.md).
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import sqlite3
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydantic import ValidationError
+
+from host.errors import InputError
+from host.station.record import RunRecord, sha256_file
+
+
+# ---------------------------------------------------------------------------------- SQLite (ro)
+def open_db(path: str | Path) -> sqlite3.Connection:
+    """The results database, read-only. InputError when it does not exist or cannot be read."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError("no results database here (run `irhs run` first or pass --db)", path=str(p))
+    try:
+        db = sqlite3.connect(f"file:{p.resolve()}?mode=ro", uri=True, timeout=30)
+        db.row_factory = sqlite3.Row
+        db.execute("SELECT 1 FROM runs LIMIT 1")
+    except sqlite3.Error as exc:
+        raise InputError(f"cannot read the results database: {exc}", path=str(p)) from exc
+    return db
+
+
+def run_row(db: sqlite3.Connection, run_id: str) -> sqlite3.Row:
+    row = db.execute("SELECT * FROM runs WHERE run_id=?", (run_id,)).fetchone()
+    if row is None:
+        raise InputError("no such run in the results database", field="RUN_ID", value=run_id)
+    return row
+
+
+def batch_row(db: sqlite3.Connection, batch_id: str) -> sqlite3.Row | None:
+    return db.execute("SELECT * FROM batches WHERE batch_id=?", (batch_id,)).fetchone()
+
+
+def batch_run_rows(db: sqlite3.Connection, batch_id: str) -> list[sqlite3.Row]:
+    rows = db.execute("SELECT * FROM runs WHERE batch_id=? ORDER BY start_time, run_id",
+                      (batch_id,)).fetchall()
+    if not rows:
+        raise InputError("no runs of this batch in the results database", field="--batch",
+                         value=batch_id)
+    return rows
+
+
+def measurement_rows(db: sqlite3.Connection, run_ids: list[str]) -> list[sqlite3.Row]:
+    """Every stored measurement of the runs, with the run's serial and the step name."""
+    if not run_ids:
+        return []
+    q = ",".join("?" * len(run_ids))
+    return db.execute(
+        "SELECT r.batch_id, r.run_id, r.serial, s.name AS step, m.name, m.value, m.units, m.low, "
+        "m.high, m.marginal_low, m.marginal_high, m.marginal, m.outcome FROM measurements m "
+        "JOIN runs r ON r.run_id = m.run_id LEFT JOIN steps s ON s.run_id = m.run_id AND "
+        f"s.idx = m.step_idx WHERE m.run_id IN ({q}) ORDER BY r.start_time, m.run_id, m.step_idx, "
+        "m.rowid", run_ids).fetchall()
+
+
+def upload_rows(db: sqlite3.Connection, run_id: str) -> list[sqlite3.Row]:
+    return db.execute("SELECT * FROM uploads WHERE run_id=? ORDER BY id", (run_id,)).fetchall()
+
+
+# ---------------------------------------------------------------------------------- run directory
+@dataclass
+class AttachmentState:
+    """An attachment the record names: ``status`` is ok, missing or corrupt (sha256 mismatch)."""
+
+    name: str
+    path: str
+    status: str
+    sha256: str
+
+
+@dataclass
+class RunData:
+    """One stored run: the record and its (verified) attachments, parsed lazily."""
+
+    run_dir: Path
+    record: RunRecord
+    attachments: dict[str, AttachmentState] = field(default_factory=dict)
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    def ok(self, name: str) -> bool:
+        a = self.attachments.get(name)
+        return a is not None and a.status == "ok"
+
+    def problems(self) -> list[str]:
+        """One line per attachment that is named by the record but missing or corrupt."""
+        return [f"{a.name} ({a.path}): {a.status}" for a in self.attachments.values()
+                if a.status != "ok"]
+
+    def text(self, name: str) -> str | None:
+        """The attachment's text if it is present and its sha256 matches the record, else None."""
+        if not self.ok(name):
+            return None
+        return (self.run_dir / self.attachments[name].path).read_text(encoding="utf-8")
+
+    def bytes_of(self, name: str) -> bytes | None:
+        if not self.ok(name):
+            return None
+        return (self.run_dir / self.attachments[name].path).read_bytes()
+
+    def result(self) -> dict | None:
+        """result.json as a dict (the calibration core's RESULT.json), or None."""
+        if "result" not in self._cache:
+            t = self.text("result")
+            try:
+                self._cache["result"] = json.loads(t) if t is not None else None
+            except json.JSONDecodeError:
+                self.attachments["result"].status = "unreadable JSON"
+                self._cache["result"] = None
+        return self._cache["result"]
+
+    def table(self, name: str) -> dict[str, np.ndarray] | None:
+        """A CSV attachment as {column: array} (numbers where the column parses, else strings)."""
+        if name not in self._cache:
+            t = self.text(name)
+            self._cache[name] = None if t is None else parse_csv_columns(t)
+        return self._cache[name]
+
+
+def parse_csv_columns(text: str) -> dict[str, np.ndarray]:
+    """CSV text with a header -> {column: array}; numeric columns become float arrays (empty
+    cells NaN), the others stay strings."""
+    rows = list(csv.reader(io.StringIO(text)))
+    rows = [r for r in rows if r]
+    if not rows:
+        return {}
+    header = [h.strip() for h in rows[0]]
+    cols: dict[str, np.ndarray] = {}
+    for j, h in enumerate(header):
+        raw = [r[j].strip() if j < len(r) else "" for r in rows[1:]]
+        try:
+            cols[h] = np.array([float(x) if x != "" else np.nan for x in raw], float)
+        except ValueError:
+            cols[h] = np.array(raw, dtype=object)
+    return cols
+
+
+def load_run(run_dir: str | Path) -> RunData:
+    """Read a run directory's record.json and check its attachments (never writes)."""
+    d = Path(run_dir)
+    p = d / "record.json"
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError("no record.json in the run directory", path=str(d)) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read: {exc}", path=str(p)) from exc
+    try:
+        rec = RunRecord.model_validate_json(text)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = ".".join(str(x) for x in err.get("loc", ()))
+        raise InputError(f"not a valid run record: {err.get('msg')}", path=str(p),
+                         field=loc or None) from exc
+    states = {}
+    for a in rec.attachments:
+        f = d / a.path
+        if not f.is_file():
+            status = "missing"
+        elif sha256_file(f) != a.sha256:
+            status = "corrupt (sha256 differs from the record)"
+        else:
+            status = "ok"
+        states[a.name] = AttachmentState(a.name, a.path, status, a.sha256)
+    return RunData(d, rec, states)
+
+
+def resolve_run_dir(db: sqlite3.Connection | None, run_id: str, runs_dir: str | Path) -> Path:
+    """The run directory of RUN_ID: from the database's ``runs.run_dir`` if it is there, else
+    ``runs_dir/RUN_ID``; RUN_ID may also be a path to a run directory."""
+    cand = []
+    if db is not None:
+        row = db.execute("SELECT run_dir FROM runs WHERE run_id=?", (run_id,)).fetchone()
+        if row is not None and row["run_dir"]:
+            cand.append(Path(row["run_dir"]))
+    cand += [Path(runs_dir) / run_id, Path(run_id)]
+    for c in cand:
+        if (c / "record.json").is_file():
+            return c
+    raise InputError("no run directory with a record.json for this run (looked in "
+                     + ", ".join(str(c) for c in cand) + ")", field="RUN_ID", value=run_id)
