@@ -31,6 +31,7 @@ from host.calibration.simulation import (TABLE2_TRUE_EXTRINSICS, Extrinsics, Obs
                                          observe, pose_plan)
 from host.detection import DetectionConfig, ImageGeometry, detect  # noqa: E402
 from host.frames import DEFAULT_TEMPS_C, RenderSettings, render_frame, spot_patches  # noqa: E402
+from host.frames.radiometry import band_radiance  # noqa: E402
 from host.frames.render import noise_sigma_counts  # noqa: E402
 
 TRUTH_CAM = TABLE2_TRUE_INTRINSICS
@@ -47,6 +48,7 @@ METHODS = {  # name: (detect method, config changes)
     "default:gaussfit": ("default", {"refine": "gaussian"}),
 }
 PHASE_BINS = np.linspace(-0.5, 0.5, 6)
+TEMPS_C = DEFAULT_TEMPS_C
 
 
 def predictions(wx, wz):
@@ -74,13 +76,15 @@ def crb_px(wx, wz, settings, truths):
     pixel values with nuisance amplitude and background plane, noise = temporal + fixed-pattern
     offset and gain + quantisation, per pixel. Returns {target: sqrt((var_u + var_v) / 2)}."""
     d = 0.02
-    base, _ = spot_patches(TRUTH_CAM, TRUTH_EXT, DEFAULT_TEMPS_C, wx, wz, settings)
+    base, _ = spot_patches(TRUTH_CAM, TRUTH_EXT, TEMPS_C, wx, wz, settings)
     pu, _ = spot_patches(TRUTH_CAM.with_params(TRUTH_CAM.params + [d, 0, 0, 0, 0, 0, 0, 0]),
-                         TRUTH_EXT, DEFAULT_TEMPS_C, wx, wz, settings)
+                         TRUTH_EXT, TEMPS_C, wx, wz, settings)
     pv, _ = spot_patches(TRUTH_CAM.with_params(TRUTH_CAM.params + [0, d, 0, 0, 0, 0, 0, 0]),
-                         TRUTH_EXT, DEFAULT_TEMPS_C, wx, wz, settings)
+                         TRUTH_EXT, TEMPS_C, wx, wz, settings)
     s_t = noise_sigma_counts(settings)
-    bg = 2100.0
+    # the fixed-pattern gain multiplies the optical signal (background radiance included), not the
+    # dark offset
+    bg = settings.responsivity_counts * float(band_radiance(settings.ambient_c, settings.band_um))
     out = {}
     for t, b, a, c in zip(truths, base, pu, pv):
         if t.state != "visible" or b is None:
@@ -106,9 +110,18 @@ def main(argv=None):
     ap.add_argument("--glints", type=int, default=0, help="spurious reflections per target")
     ap.add_argument("--every", type=int, default=1, help="use every K-th pose (quick look)")
     ap.add_argument("--no-calibrate", action="store_true", help="skip the end-to-end calibration")
+    ap.add_argument("--temps", nargs=3, type=float, default=DEFAULT_TEMPS_C, metavar="TEMP_C",
+                    help="heater temperatures of D1..D3 (default 400 350 300)")
+    ap.add_argument("--netd-k", type=float, default=RenderSettings().netd_k,
+                    help="temporal noise as NETD, K (default 0.05)")
+    ap.add_argument("--fpn-gain", type=float, default=RenderSettings().fpn_gain_rel,
+                    help="residual fixed-pattern gain, relative sigma (default 0.005)")
     args = ap.parse_args(argv)
 
-    settings = RenderSettings(glints_per_target=args.glints)
+    global TEMPS_C
+    TEMPS_C = tuple(args.temps)
+    settings = RenderSettings(glints_per_target=args.glints, netd_k=args.netd_k,
+                              fpn_gain_rel=args.fpn_gain)
     geometry = ImageGeometry.from_model(ROUGH_CAM, uncertainty_px=3.0)
     cfgs = {m: DetectionConfig(geometry=geometry).replace(**kw) for m, (_, kw) in METHODS.items()}
     wx_all, wz_all = pose_plan()
@@ -123,7 +136,7 @@ def main(argv=None):
     for i in poses:
         wx, wz = wx_all[i], wz_all[i]
         t0 = time.perf_counter()
-        frame = render_frame(TRUTH_CAM, TRUTH_EXT, DEFAULT_TEMPS_C, wx, wz, settings, seed=i)
+        frame = render_frame(TRUTH_CAM, TRUTH_EXT, TEMPS_C, wx, wz, settings, seed=i)
         render_ms.append((time.perf_counter() - t0) * 1e3)
         pred = predictions(wx, wz)
         truth = frame.truth
@@ -165,7 +178,7 @@ def main(argv=None):
     sig = noise_sigma_counts(settings)
     crb = float(np.sqrt(np.mean(np.square(crbs)))) if crbs else float("nan")
     print(f"bench_detection: {len(poses)} poses, {n_vis} fully visible target spots, {n_near} near "
-          f"an edge, {n_trunc} truncated; glints/target {args.glints}; temps {DEFAULT_TEMPS_C} C")
+          f"an edge, {n_trunc} truncated; glints/target {args.glints}; temps {TEMPS_C} C")
     print(f"  noise: temporal {sig:.2f} counts (NETD {settings.netd_k * 1e3:.0f} mK), FPN offset "
           f"{settings.fpn_offset_counts} counts, gain {settings.fpn_gain_rel:.1%}")
     print(f"  render: median {np.median(render_ms):.2f} ms/frame; rough-model prediction error "

@@ -26,7 +26,7 @@ class ImageGeometry:
         """From a camera model with ``rho_of_theta`` (Scaramuzza) or ``f_px`` (equidistant);
         ``uncertainty_px``: how well that model is known (2 px: a calibration of the same type)."""
         if hasattr(model, "rho_of_theta"):
-            rb, rl = (float(model.rho_of_theta(np.radians(a)))
+            rb, rl = (float(model.rho_of_theta(np.atleast_1d(np.radians(a)))[0])
                       for a in (blind_field_deg, lens_field_max_deg))
         else:
             rb, rl = (model.f_px * np.radians(a) for a in (blind_field_deg, lens_field_max_deg))

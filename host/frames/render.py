@@ -240,15 +240,15 @@ def _render_disc(camera, c, n, radius, settings, kernel):
 
 @lru_cache(maxsize=8)
 def _edge_radii(camera, settings):
-    rb = float(camera.rho_of_theta(np.radians(settings.blind_field_deg)))
-    rl = float(camera.rho_of_theta(np.radians(min(settings.lens_field_max_deg, 179.0))))
+    th = np.radians([settings.blind_field_deg, min(settings.lens_field_max_deg, 179.0)])
+    rb, rl = (float(x) for x in camera.rho_of_theta(th))
     return rb, rl
 
 
 def _edge_distance_px(camera, uv, theta_deg, settings):
     W, H = camera.width, camera.height
     d_border = min(uv[0] + 0.5, W - 0.5 - uv[0], uv[1] + 0.5, H - 0.5 - uv[1])
-    rho = float(camera.rho_of_theta(np.radians(theta_deg)))
+    rho = float(camera.rho_of_theta(np.atleast_1d(np.radians(theta_deg)))[0])
     rb, rl = _edge_radii(camera, settings)
     d_blind = rho - rb
     d_lens = rl - rho if np.isfinite(rl) else np.inf

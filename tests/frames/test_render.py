@@ -73,8 +73,8 @@ def test_spot_energy_matches_radiometry_and_centroid_matches_truth(cam, ext):
         r = 0.5 * s.disc_diameter_m / s.length_unit_m
         # solid angle of the (nearly face-on) disc times the local pixels per steradian
         theta = np.radians(t.field_angle_deg)
-        rho = cam.rho_of_theta(theta)
-        d_rho = (cam.rho_of_theta(theta + 1e-5) - rho) / 1e-5
+        rho = cam.rho_of_theta(np.atleast_1d(theta))[0]
+        d_rho = (cam.rho_of_theta(np.atleast_1d(theta + 1e-5))[0] - rho) / 1e-5
         px_per_sr = d_rho * rho / np.sin(theta) * cam.k
         area_px = np.pi * r**2 / dist**2 * px_per_sr
         dL = s.emissivity * (band_radiance(DEFAULT_TEMPS_C[t.target - 1]) - band_radiance(25.0))
