@@ -16,6 +16,7 @@ set(CMAKE_POSITION_INDEPENDENT_CODE ON)
 set(IRHS_WARN -std=c99 -Wall -Wextra -Werror -pedantic -Wshadow -Wconversion -Wno-sign-conversion)
 if(IRHS_SANITIZE)
   set(IRHS_SAN -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer)
+  add_compile_options(-O1)  # ASan's advice; keeps the exhaustive tests fast
   add_compile_options(${IRHS_SAN})
   add_link_options(${IRHS_SAN})
 endif()

@@ -252,6 +252,7 @@ typedef struct {
     uint32_t frame_id, frame_ts_ms, frame_bytes, frames_captured;
     irhs_window_t windows[IRHS_MAX_WINDOWS];
     uint32_t xfer_next, xfer_end, xfer_prev, xfer_prev_len, xfer_max_block;
+    size_t resp_cap;                      /* the caller's response buffer (capped at IRHS_MAX_PDU) */
     uint8_t out[IRHS_MAX_PDU];            /* response scratch */
 } irhs_ctx_t;
 

@@ -87,6 +87,14 @@ int irhs_ramflash_prog(void *ctx, uint32_t addr, const void *buf, uint32_t len)
         return IRHS_ERR_IO;
     if (addr > rf->size || len > rf->size - addr)
         return IRHS_ERR_ARG;
+    if (rf->cut_countdown < 0 || rf->cut_countdown >= (int64_t)len) { /* no cut inside: fast path */
+        for (i = 0; i < len; i++)
+            rf->mem[addr + i] &= p[i];
+        if (rf->cut_countdown >= 0)
+            rf->cut_countdown -= (int64_t)len;
+        rf->byte_ops += len;
+        return IRHS_OK;
+    }
     for (i = 0; i < len; i++) {
         if (byte_op(rf, rf->mem + addr + i, p[i], 0) != 0) {
             spoil_rest(rf, rf->mem + addr + i + 1, p + i + 1, len - i - 1, 0);
@@ -106,6 +114,13 @@ int irhs_ramflash_erase(void *ctx, uint32_t addr)
     if (addr >= rf->size)
         return IRHS_ERR_ARG;
     base = addr - addr % rf->sector_size;
+    if (rf->cut_countdown < 0 || rf->cut_countdown >= (int64_t)rf->sector_size) {
+        memset(rf->mem + base, 0xFF, rf->sector_size);
+        if (rf->cut_countdown >= 0)
+            rf->cut_countdown -= (int64_t)rf->sector_size;
+        rf->byte_ops += rf->sector_size;
+        return IRHS_OK;
+    }
     for (i = 0; i < rf->sector_size; i++) {
         if (byte_op(rf, rf->mem + base + i, 0xFF, 1) != 0) {
             uint32_t j;

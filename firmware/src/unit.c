@@ -124,6 +124,9 @@ static void tick(irhs_ctx_t *ctx, uint32_t now)
 }
 
 /* ---------------------------------------------------------------- response helpers */
+/* A positive response of n bytes fits the caller's buffer: checked before any state change. */
+#define FITS(ctx, n) ((n) <= (ctx)->resp_cap)
+
 static size_t nrc(irhs_ctx_t *ctx, uint8_t sid, uint8_t code)
 {
     ctx->out[0] = 0x7F;
@@ -268,6 +271,8 @@ static size_t svc_dsc(irhs_ctx_t *ctx, const uint8_t *req, size_t len)
         return nrc(ctx, 0x10, IRHS_NRC_SFNS);
     if (len != 2)
         return nrc(ctx, 0x10, IRHS_NRC_IMLOIF);
+    if (!FITS(ctx, 6u) && !(req[1] & SPRMIB))
+        return nrc(ctx, 0x10, IRHS_NRC_RTL);
     set_session(ctx, sf);
     ctx->out[0] = 0x50;
     ctx->out[1] = sf;
@@ -320,6 +325,8 @@ static size_t svc_security(irhs_ctx_t *ctx, const uint8_t *req, size_t len, uint
             return nrc(ctx, 0x27, IRHS_NRC_IMLOIF);
         if (ctx->lockout)
             return nrc(ctx, 0x27, IRHS_NRC_RTDNE);
+        if (!FITS(ctx, 2u + IRHS_SEED_LEN))
+            return nrc(ctx, 0x27, IRHS_NRC_RTL);
         ctx->out[0] = 0x67;
         ctx->out[1] = 0x01;
         if (ctx->unlocked) {
@@ -378,6 +385,8 @@ static size_t rid_commit(irhs_ctx_t *ctx, size_t len)
         return nrc(ctx, 0x31, IRHS_NRC_CNC);
     if (!ctx->unlocked)
         return nrc(ctx, 0x31, IRHS_NRC_SAD);
+    if (!FITS(ctx, 14u))
+        return nrc(ctx, 0x31, IRHS_NRC_RTL);
     r = irhs_store_commit(ctx);
     if (r == IRHS_R_NO_STAGED)
         return nrc(ctx, 0x31, IRHS_NRC_RSE);
@@ -467,6 +476,8 @@ static size_t rid_capture(irhs_ctx_t *ctx, const uint8_t *req, size_t len)
         total += 2u * (uint32_t)win[i].width * win[i].height;
     if (ctx->ops.frame_capture == NULL || ctx->ops.frame_read == NULL)
         return nrc(ctx, 0x31, IRHS_NRC_CNC);
+    if (!FITS(ctx, 17u))
+        return nrc(ctx, 0x31, IRHS_NRC_RTL);
     ctx->have_frame = 0;
     ctx->frame_id++;
     if (ctx->ops.frame_capture(ctx->ops.user, ctx->frame_id, win, (uint32_t)nw, &ts) != 0)
@@ -529,6 +540,8 @@ static size_t svc_request_upload(irhs_ctx_t *ctx, const uint8_t *req, size_t len
     off = addr - IRHS_FRAME_BASE;
     if (off >= ctx->frame_bytes || size == 0 || size > ctx->frame_bytes - off)
         return nrc(ctx, 0x35, IRHS_NRC_ROOR);
+    if (!FITS(ctx, 4u))
+        return nrc(ctx, 0x35, IRHS_NRC_RTL);
     ctx->xfer_active = 1;
     ctx->xfer_next = off;
     ctx->xfer_end = off + size;
@@ -565,6 +578,8 @@ static size_t svc_transfer_data(irhs_ctx_t *ctx, const uint8_t *req, size_t len)
     } else {
         return nrc(ctx, 0x36, IRHS_NRC_WBSC);
     }
+    if (!FITS(ctx, 2u + n))
+        return nrc(ctx, 0x36, IRHS_NRC_RTL);
     if (ctx->ops.frame_read(ctx->ops.user, off, ctx->out + 2, n) != 0)
         return nrc(ctx, 0x36, IRHS_NRC_GPF);
     if (bsc == ctx->xfer_bsc) {
@@ -603,6 +618,7 @@ size_t irhs_uds_handle(irhs_ctx_t *ctx, const uint8_t *req, size_t req_len, uint
     now = now_ms(ctx);
     tick(ctx, now);
     ctx->last_req_ms = now;
+    ctx->resp_cap = resp_cap < IRHS_MAX_PDU ? resp_cap : IRHS_MAX_PDU;
     if (req_len > IRHS_MAX_PDU) {
         n = nrc(ctx, req[0], IRHS_NRC_IMLOIF);
     } else {
