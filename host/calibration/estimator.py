@@ -237,7 +237,7 @@ class _Problem:
         tg[self._free_cols] = x[:o]
         tg[2] = self.z1
         X_D = tg.reshape(self.K, 3)[self.tgt]
-        X_P = np.matmul(self.Rpb, X_D[:, :, None])[:, :, 0]
+        X_P = np.einsum("nij,nj->ni", self.Rpb, X_D)
         Y = X_P - t if self.form == "correct" else X_P
         Xc = Y @ Rcp.T
         if self.form == "printed":
@@ -253,16 +253,18 @@ class _Problem:
             uv[bad] = np.array([intr.u0, intr.v0]) + 1e3
             J_X[bad] = 0.0
             J_p[bad] = 0.0
-        J = np.zeros((self.n, 2, self.nx))
-        # targets: d Xc / d X_D = Rcp Rpb (scattered into each row's own target columns)
+        # d uv / d extrinsics: targets (J_X Rcp Rpb into each row's own target columns),
+        # angles (J_X dR Y), offset (-J_X or -J_X Rcp)
+        J = np.empty((self.n, 2, self.nx))
         J_t = np.matmul(J_X @ Rcp, self.Rpb)                                    # (n,2,3)
         full = np.zeros((self.n, 2, self.K, 3))
         full[self._rows, :, self.tgt, :] = J_t
         J[:, :, :o] = full.reshape(self.n, 2, 3 * self.K)[:, :, self._free_cols]
-        # angles alpha, beta, phi: d Xc = dR Y
-        dRs = (Ry @ _drot("x", al) @ Rz, _drot("y", be) @ Rx @ Rz, Ry @ Rx @ _drot("z", ph))
-        dXc = np.stack([Y @ dR.T for dR in dRs], -1)                            # (n,3,3)
-        J[:, :, o:o + 3] = np.matmul(J_X, dXc)
+        dX = np.empty((self.n, 3, 3))
+        for a, dR in enumerate((Ry @ _drot("x", al) @ Rz, _drot("y", be) @ Rx @ Rz,
+                                Ry @ Rx @ _drot("z", ph))):
+            dX[:, :, a] = Y @ dR.T
+        J[:, :, o:o + 3] = np.matmul(J_X, dX)
         J[:, :, o + 3:o + 6] = -(J_X if self.form == "printed" else J_X @ Rcp)
         J[:, :, self.n_ext:] = J_p
         r = (uv - self.uv_obs).ravel()

@@ -36,9 +36,13 @@ _NEWTON_MAX = 8
 # --------------------------------------------------------------------------- shared polynomial core
 def _polyval(rho, c):
     """Horner evaluation of ascending coefficients ``c`` (faster than numpy's polyval for short c)."""
-    out = np.full_like(rho, c[-1], dtype=float)
-    for ci in c[-2::-1]:
-        out = out * rho + ci
+    if len(c) == 1:
+        return np.full_like(rho, c[0], dtype=float)
+    out = rho * c[-1]
+    out += c[-2]
+    for ci in c[-3::-1]:
+        out *= rho
+        out += ci
     return out
 
 
@@ -51,24 +55,27 @@ def _theta_lut(poly_full, rho_max):
     return rho[: stop + 1], th[: stop + 1]
 
 
-def _solve_rho(poly_full, lut, theta, clamp=False):
+def _solve_rho(poly_full, lut, theta, clamp=False, cos_sin=None):
     """Smallest positive rho with field angle ``theta`` (rad); NaN where none (unless ``clamp``:
-    then the branch end, used by the estimator to keep residuals finite)."""
+    then the branch end, used by the estimator to keep residuals finite). ``cos_sin`` may pass
+    (cos theta, sin theta) when the caller has them."""
     rho_t, th_t = lut
     theta = np.asarray(theta, float)
     ok = (theta >= 0) & (theta <= th_t[-1])
     rho = np.interp(theta, th_t, rho_t)
     rho_end = rho.copy()
-    c, s = np.cos(theta), np.sin(theta)
+    c, s = (np.cos(theta), np.sin(theta)) if cos_sin is None else cos_sin
     dpoly = np.arange(1, len(poly_full)) * poly_full[1:]
-    for _ in range(_NEWTON_MAX):  # Newton on F(rho) = rho cos(theta) - P(rho) sin(theta)
-        F = rho * c - _polyval(rho, poly_full) * s
-        dF = c - _polyval(rho, dpoly) * s
-        with np.errstate(invalid="ignore", divide="ignore"):
-            step = np.where(np.abs(dF) > 1e-300, F / dF, 0.0)
-        rho = rho - step
-        if not np.any(np.abs(step[ok]) > 1e-13 * (1.0 + np.abs(rho[ok]))):
-            break
+    tol = 1e-13 * (1.0 + rho_t[-1])
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        for _ in range(_NEWTON_MAX):  # Newton on F(rho) = rho cos(theta) - P(rho) sin(theta)
+            F = rho * c - _polyval(rho, poly_full) * s
+            dF = c - _polyval(rho, dpoly) * s
+            step = F / dF
+            step[~ok | ~np.isfinite(step)] = 0.0
+            rho -= step
+            if np.max(np.abs(step), initial=0.0) <= tol:
+                break
     if clamp:
         return np.where(ok, rho, rho_end), ok
     return np.where(ok, rho, np.nan), ok
@@ -76,15 +83,17 @@ def _solve_rho(poly_full, lut, theta, clamp=False):
 
 def _radial_jac(X, r, rho, drho_dr, drho_dz):
     """d(u', v')/dX (N,2,3) of u' = rho x / r, v' = rho y / r, given rho(r, z)'s partials."""
-    x, y = X[:, 0], X[:, 1]
-    cx, sy = x / r, y / r
-    r3 = r ** 3
-    J = np.empty((len(x), 2, 3))
-    J[:, 0, 0] = drho_dr * cx * cx + rho * y * y / r3
-    J[:, 0, 1] = drho_dr * sy * cx - rho * x * y / r3
+    inv_r = 1.0 / r
+    cx, sy = X[:, 0] * inv_r, X[:, 1] * inv_r
+    q = rho * inv_r                       # rho / r
+    a = drho_dr - q
+    J = np.empty((len(r), 2, 3))
+    axy = a * cx * sy
+    J[:, 0, 0] = a * cx * cx + q
+    J[:, 0, 1] = axy
     J[:, 0, 2] = drho_dz * cx
-    J[:, 1, 0] = drho_dr * cx * sy - rho * x * y / r3
-    J[:, 1, 1] = drho_dr * sy * sy + rho * x * x / r3
+    J[:, 1, 0] = axy
+    J[:, 1, 1] = a * sy * sy + q
     J[:, 1, 2] = drho_dz * sy
     return J
 
@@ -95,7 +104,9 @@ def _poly_image_plane(X, poly_full, lut, jac=False, clamp=False):
     Returns (up, vp, ok[, J_X (N,2,3), J_c (N,2,len(poly_full))])."""
     r = np.hypot(X[:, 0], X[:, 1])
     theta = np.arctan2(r, X[:, 2])
-    rho, ok = _solve_rho(poly_full, lut, theta, clamp=clamp)
+    n = np.hypot(r, X[:, 2])
+    ns = np.where(n > 0, n, 1.0)
+    rho, ok = _solve_rho(poly_full, lut, theta, clamp=clamp, cos_sin=(X[:, 2] / ns, r / ns))
     ok = ok & (r > 0)
     rs = np.where(r > 0, r, 1.0)
     up, vp = rho * X[:, 0] / rs, rho * X[:, 1] / rs
@@ -107,8 +118,10 @@ def _poly_image_plane(X, poly_full, lut, jac=False, clamp=False):
     with np.errstate(invalid="ignore", divide="ignore"):
         drho_dz = -rho / D
         drho_dr = _polyval(rho, poly_full) / D
-        powers = rho[:, None] ** np.arange(len(poly_full))[None, :]
-        drho_dc = rs[:, None] * powers / D[:, None]
+        drho_dc = np.empty((len(rho), len(poly_full)))
+        drho_dc[:, 0] = rs / D
+        for i in range(1, len(poly_full)):
+            drho_dc[:, i] = drho_dc[:, i - 1] * rho
     J_X = _radial_jac(X, rs, rho, drho_dr, drho_dz)
     J_c = np.empty((len(X), 2, len(poly_full)))
     J_c[:, 0, :] = drho_dc * (X[:, 0] / rs)[:, None]
@@ -281,7 +294,8 @@ class ScaramuzzaModel:
         J_p[:, 1, 1] = 1.0
         J_p[:, 0, 2] = up
         J_p[:, 0, 3] = vp
-        J_c = np.delete(J_c, 1, axis=2)                        # w.r.t. [a0, a2, a3, ...]
+        keep = [0] + list(range(2, J_c.shape[2]))             # w.r.t. [a0, a2, a3, ...]
+        J_c = J_c[:, :, keep]
         J_p[:, 0, 4:] = self.k * J_c[:, 0, :] + self.s * J_c[:, 1, :]
         J_p[:, 1, 4:] = J_c[:, 1, :]
         if clamp:
