@@ -151,13 +151,22 @@ class _Sweep:
                 self.refit()
 
     def missed(self, pose, pred, res) -> bool:
-        """A target the model expects well inside the field but not found: read a full frame."""
+        """A target the model expects well inside the field, but neither found nor rejected
+        (with a reason) near its predicted place: the window missed it -> read a full frame."""
         if pred is None:
             return False
         uv, th = self.model.predict(pose.omega_x_deg, pose.omega_z_deg)
         inside = visible(uv, th, self.W, self.H, margin_deg=-3.0, margin_px=-8.0)
         got = set(res.matched())
-        return any(inside[k] and (k + 1) not in got for k in range(len(inside)))
+        gate = 0.5 * self.cfg.detection.window_px
+        seen = [(r.u, r.v) for r in res.rejected] + [(s.u, s.v) for s in res.spots]
+        for k in range(len(inside)):
+            if not inside[k] or (k + 1) in got:
+                continue
+            if any(np.hypot(u - uv[k, 0], v - uv[k, 1]) <= gate for u, v in seen):
+                continue          # there, but rejected by the detector for a stated reason
+            return True
+        return False
 
 
 def step_sweep(ctx):

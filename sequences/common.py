@@ -153,7 +153,8 @@ def thermal_stability(ctx, ref_pose, model: RoughModel):
     table, sensor = ctx.hw.table, ctx.hw.sensor
     table.move_to(ref_pose[0], ref_pose[1])
     table.wait_in_position(ctx.cfg.safety.move_timeout_s)
-    wins, pred = predicted_windows(model, ref_pose[0], ref_pose[1], 48, W, H)
+    uv0, th0 = model.predict(ref_pose[0], ref_pose[1])
+    vis0 = visible(uv0, th0, W, H, margin_deg=3.0, margin_px=6.0)
     found: dict[int, tuple] = {}
     samples = []   # (t, {target: power}, {target: intensity})
     t0 = ctx.clock.now_s()
@@ -171,14 +172,18 @@ def thermal_stability(ctx, ref_pose, model: RoughModel):
             power[tg.target] = r.power_w
             rows.append([round(t, 3), tg.target, tg.supply, tg.channel, r.voltage_v, r.current_a,
                          r.power_w, ""])
-        if found:
-            wins = [Window(*window_around(u, v, ctx.cfg.detection.window_px, W, H))
-                    for (u, v) in found.values()]
-            pred = np.full((len(targets), 2), np.nan)
-            for k, (u, v) in found.items():
-                pred[k - 1] = (u, v)
+        # a small window on each spot found, a wide one around the prediction of the others
+        wins, pred = [], np.full((len(targets), 2), np.nan)
+        for k in targets:
+            if k in found:
+                pred[k - 1] = found[k]
+                wins.append(Window(*window_around(*found[k], ctx.cfg.detection.window_px, W, H)))
+            elif vis0[k - 1]:
+                pred[k - 1] = uv0[k - 1]
+                wins.append(Window(*window_around(*uv0[k - 1], 48, W, H)))
         frame = sensor.capture(wins)
-        res = detect_frame(frame, ctx.cfg, predicted=pred, gate_px=None if found else 30.0)
+        res = detect_frame(frame, ctx.cfg, predicted=pred,
+                           gate_px=None if len(found) == len(targets) else 30.0)
         for k, sp in res.matched().items():
             found[k] = (sp.u, sp.v)
             inten[k] = sp.sum

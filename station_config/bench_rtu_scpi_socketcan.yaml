@@ -23,9 +23,9 @@ hardware:
     settings: {interface: socketcan, channel: can0, bitrate: 1000000}
 
 targets:
-  - {target: 1, supply: supply1, channel: 1, voltage_v: 12.0, current_limit_a: 1.5, ovp_v: 13.0, ocp_a: 1.8}
-  - {target: 2, supply: supply1, channel: 2, voltage_v: 12.0, current_limit_a: 1.5, ovp_v: 13.0, ocp_a: 1.8}
-  - {target: 3, supply: supply1, channel: 3, voltage_v: 12.0, current_limit_a: 1.5, ovp_v: 13.0, ocp_a: 1.8}
+  - {target: 1, supply: supply1, channel: 1, voltage_v: 24.0, current_limit_a: 2.5, ovp_v: 26.0, ocp_a: 3.0}
+  - {target: 2, supply: supply1, channel: 2, voltage_v: 24.0, current_limit_a: 2.5, ovp_v: 26.0, ocp_a: 3.0}
+  - {target: 3, supply: supply1, channel: 3, voltage_v: 24.0, current_limit_a: 2.5, ovp_v: 26.0, ocp_a: 3.0}
 
 guess:
   targets: [[0, 0, 10], [0, 0, 10], [0, 0, 10]]

@@ -29,12 +29,12 @@ hardware:
     settings: {interface: slcan, channel: "socket://127.0.0.1:0", bitrate: 1000000}
 
 targets:   # 1-based targets, 1-based supply channels
-  - {target: 1, supply: supply1, channel: 1, voltage_v: 12.0, current_limit_a: 1.5, ovp_v: 13.0, ocp_a: 1.8}
-  - {target: 2, supply: supply1, channel: 2, voltage_v: 12.0, current_limit_a: 1.5, ovp_v: 13.0, ocp_a: 1.8}
-  - {target: 3, supply: supply1, channel: 3, voltage_v: 12.0, current_limit_a: 1.5, ovp_v: 13.0, ocp_a: 1.8}
+  - {target: 1, supply: supply1, channel: 1, voltage_v: 24.0, current_limit_a: 2.5, ovp_v: 26.0, ocp_a: 3.0}
+  - {target: 2, supply: supply1, channel: 2, voltage_v: 24.0, current_limit_a: 2.5, ovp_v: 26.0, ocp_a: 3.0}
+  - {target: 3, supply: supply1, channel: 3, voltage_v: 24.0, current_limit_a: 2.5, ovp_v: 26.0, ocp_a: 3.0}
 
-guess:     # paper Table 2, initial guesses
-  targets: [[0, 0, 10], [0, 0, 10], [0, 0, 10]]
+guess:     # the site layout measured roughly (tape measure), units of 0.1 m; mount from the design
+  targets: [[0.8, 1.1, 10], [-1.1, -0.9, 9.2], [0.1, -0.1, 8.8]]
   camera_xyz: [0, 0, 1]
   alpha_deg: 0
   beta_deg: 0

@@ -167,7 +167,11 @@ class Engine:
                 except (KeyboardInterrupt, Terminated) as exc:
                     # an interrupt between steps (outside a step's own handling)
                     self._aborted = self._ended = True
-                    self._note_abort(exc)
+                    what = "operator abort (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) \
+                        else "terminated (SIGTERM)"
+                    self.emit("info", f"{what} at step {step.name}")
+                    if self.record.failure is None:
+                        self.record.failure = FailureReason(step=step.name, message=what)
         finally:
             with deferred_interrupts(self.emit) as d:
                 self._final_safe_state()
@@ -176,9 +180,6 @@ class Engine:
                     self._aborted = True
             restore()
         return self.record.outcome
-
-    def _note_abort(self, exc):
-        self.emit("info", f"aborted by {type(exc).__name__}")
 
     def _skip(self, step: Step):
         rec = StepRecord(name=step.name, outcome=Outcome.SKIPPED, start_time=now_iso(),
@@ -333,18 +334,20 @@ class Engine:
         self.record.outcome = Outcome.combine(outs)
         self.record.end_time = now_iso()
         self._update_cycle_time()
-        if self.run_dir is not None:
-            self.run_dir.journal("run_end", outcome=self.record.outcome.value)
-            self.run_dir.write_record(self.record)
-        if self.store is not None:
-            try:
-                self.store.save_run(self.record, self.run_dir.path if self.run_dir else "")
-            except Exception as exc:  # noqa: BLE001 - the run directory still has everything
-                self.emit("warning", f"results database write failed: {exc}")
         self.emit("run_end", f"run {self.record.run_id}: {self.record.outcome.value}"
                   + (f" - {self.record.failure.step}: {self.record.failure.message}"
                      if self.record.failure else ""),
                   outcome=self.record.outcome.value)
+        if self.run_dir is not None:
+            self.run_dir.journal("run_end", outcome=self.record.outcome.value)
+            self.run_dir.write_record(self.record)   # last: its hashes cover the final files
+        if self.store is not None:
+            try:
+                self.store.save_run(self.record, self.run_dir.path if self.run_dir else "")
+            except Exception as exc:  # noqa: BLE001 - the run directory still has everything
+                if self.events is not None and self.events.terminal is not None:
+                    print(f"warning: results database write failed: {exc}",
+                          file=self.events.terminal)
 
 
 def new_record(*, run_id: str, serial: str, station_id: str, sequence: str, operator: str,

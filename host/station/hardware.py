@@ -73,11 +73,12 @@ class Hardware:
                 pass
 
 
-def build_hardware(cfg, endpoints: dict | None = None) -> Hardware:
+def build_hardware(cfg, endpoints: dict | None = None, sensor=None) -> Hardware:
+    """``sensor``: an already-built sensor driver to use instead of the config's (tests)."""
     hw = cfg.hardware
     return Hardware(table=make_driver("table", hw.table, endpoints),
                     supplies={h.name: make_driver("heater", h, endpoints) for h in hw.heaters},
-                    sensor=make_driver("sensor", hw.sensor, endpoints))
+                    sensor=sensor if sensor is not None else make_driver("sensor", hw.sensor, endpoints))
 
 
 def backup_factory(cfg, endpoints: dict | None = None):
@@ -89,9 +90,9 @@ def backup_factory(cfg, endpoints: dict | None = None):
     return open_backup
 
 
-def open_hardware(cfg, endpoints: dict | None = None) -> Hardware:
+def open_hardware(cfg, endpoints: dict | None = None, sensor=None) -> Hardware:
     """Build and open every driver; a failure closes what was opened and raises SafetyError."""
-    hwb = build_hardware(cfg, endpoints)
+    hwb = build_hardware(cfg, endpoints, sensor)
     opened = []
     try:
         for d in hwb.drivers():

@@ -56,7 +56,8 @@ class Station:
     simulator host for the duration of a batch."""
 
     def __init__(self, loaded, *, runs_dir: str | None = None, database: str | None = None,
-                 sim_endpoints: dict | None = None, events: EventLog | None = None):
+                 sim_endpoints: dict | None = None, events: EventLog | None = None,
+                 sensor=None):
         self.loaded = loaded
         self.cfg = loaded.config
         self.runs_dir = Path(runs_dir or self.cfg.station.runs_dir)
@@ -64,6 +65,7 @@ class Station:
                                          else self.cfg.station.database))
         self.events = events or EventLog()
         self._sim_endpoints = sim_endpoints
+        self._sensor = sensor      # an in-process sensor driver (tests), else from the config
         self.sim = None            # SimHandle when this process started the simulators
         self.control = None        # simulator control client (simulated station)
         self.hw = None
@@ -102,7 +104,8 @@ class Station:
         if self.control is not None:
             self.clock = SimClock(self.control)
         try:
-            self.hw = open_hardware(self.cfg, self.endpoints)
+            sensor = self._sensor(self.control) if callable(self._sensor) else self._sensor
+            self.hw = open_hardware(self.cfg, self.endpoints, sensor=sensor)
         except DriverError as exc:
             raise SafetyError(f"cannot open the hardware: {exc}") from exc
         th, sf = self.cfg.thermal, self.cfg.safety
