@@ -1,0 +1,127 @@
+"""A python-can bus from explicit settings, and the bit-level timing of CAN / CAN FD frames.
+
+:class:`CanBusSettings` names everything python-can needs (``interface``, ``channel``, ``bitrate``,
+``fd``, ``data_bitrate`` and interface-specific ``options``); :func:`open_bus` passes them to
+``can.Bus(..., ignore_config=True)`` so no implicit ``~/can.conf`` or ``CAN_*`` environment variable is
+ever read. The same settings work for socketcan, pcan, kvaser, slcan ...::
+
+    interface: slcan            channel: socket://127.0.0.1:5000   options: {sleep_after_open: 0}
+    interface: slcan            channel: bufsocket://127.0.0.1:5000   (same stream, buffered reads:
+                                drivers/serial_urls/protocol_bufsocket.py; ~5x faster on loopback)
+    interface: socketcan        channel: can0
+    interface: pcan             channel: PCAN_USBBUS1   fd: true   data_bitrate: 2000000
+                                options: {f_clock_mhz: 80, nom_brp: 1, ...}   (pcan FD timing keys)
+
+:func:`frame_bits` / :func:`frame_time_s` give the length on the wire of one data frame (11-bit id)
+with worst-case bit stuffing, used by the sensor simulator (bus time on the virtual clock) and by
+``bench/bench_can.py``.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from drivers.errors import CommsError, DriverConfigError
+
+#: payload sizes a CAN FD frame can have (DLC 0..15)
+CAN_FD_DLC_SIZES = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+
+
+class CanBusSettings(BaseModel):
+    """The CAN adapter of one station position. Every key is passed explicitly to python-can."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    interface: str = Field(..., min_length=1, description="python-can interface: slcan, socketcan, pcan, kvaser, ...")
+    channel: str = Field(..., min_length=1, description="adapter channel: can0, PCAN_USBBUS1, socket://HOST:PORT ...")
+    bitrate: int = Field(1_000_000, gt=0, description="nominal (arbitration) bitrate, bit/s")
+    fd: bool = False
+    data_bitrate: int | None = Field(None, gt=0, description="CAN FD data-phase bitrate, bit/s")
+    #: interface-specific keywords passed to can.Bus unchanged (e.g. slcan sleep_after_open, pcan timing)
+    options: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _fd_rates(self):
+        if self.data_bitrate is not None and not self.fd:
+            raise ValueError("data_bitrate is only meaningful with fd: true")
+        reserved = {"interface", "channel", "bitrate", "fd", "data_bitrate", "ignore_config"} & set(self.options)
+        if reserved:
+            raise ValueError(f"options must not repeat {sorted(reserved)}: give them as top-level keys")
+        return self
+
+    @property
+    def data_phase_bitrate(self) -> int:
+        """Bitrate of the data phase (the nominal bitrate for classic CAN or FD without switch)."""
+        return int(self.data_bitrate or self.bitrate)
+
+
+def open_bus(settings: CanBusSettings, *, device: str | None = None):
+    """Open the configured adapter (``can.Bus`` with ``ignore_config=True``). Wraps python-can's errors:
+    an unknown interface -> DriverConfigError, an adapter that cannot be opened -> CommsError."""
+    import can
+
+    if settings.channel.lower().startswith("bufsocket://"):
+        from drivers.serial_urls import register
+
+        register()
+    kwargs: dict[str, Any] = dict(settings.options)
+    kwargs.update(interface=settings.interface, channel=settings.channel, bitrate=settings.bitrate)
+    if settings.fd:
+        kwargs["fd"] = True
+        if settings.data_bitrate is not None:
+            kwargs["data_bitrate"] = settings.data_bitrate
+    try:
+        return can.Bus(ignore_config=True, **kwargs)
+    except (can.CanInterfaceNotImplementedError, NotImplementedError) as exc:
+        raise DriverConfigError(f"CAN interface {settings.interface!r} is not available: {exc}",
+                                device=device) from exc
+    except (can.CanInitializationError, can.CanError, OSError) as exc:
+        raise CommsError(f"cannot open CAN adapter {settings.interface}:{settings.channel}: {exc}",
+                         device=device) from exc
+    except (ValueError, TypeError) as exc:
+        raise DriverConfigError(f"CAN adapter {settings.interface}:{settings.channel} refused the "
+                                f"settings: {exc}", device=device) from exc
+
+
+def fd_dlc_size(n_bytes: int) -> int:
+    """The CAN FD frame size that carries ``n_bytes`` (0..64): the next DLC step."""
+    for size in CAN_FD_DLC_SIZES:
+        if n_bytes <= size:
+            return size
+    raise ValueError(f"a CAN FD frame carries at most 64 bytes, not {n_bytes}")
+
+
+def frame_bits(n_data: int, *, fd: bool = False, brs: bool = False) -> tuple[int, int]:
+    """(bits at the nominal bitrate, bits at the data bitrate) of one 11-bit-id data frame carrying
+    ``n_data`` bytes, with worst-case bit stuffing and the 3-bit interframe space.
+
+    Classic CAN: 47 + 8 n bits before stuffing (SOF..EOF + IFS), of which 34 + 8 n are stuffable
+    (one stuff bit per 4 in the worst case). CAN FD (ISO 11898-1:2015): arbitration SOF, id, RRS,
+    IDE, FDF, res, BRS = 17 bits; data phase ESI, DLC, data, stuff count (4), CRC-17/21 (fixed
+    stuff bits: one per 4 CRC bits) and the CRC delimiter; then ACK, delimiters, EOF and IFS = 12
+    nominal bits. With ``brs`` the data phase runs at the data bitrate, else everything is nominal.
+    """
+    if not fd:
+        if not 0 <= n_data <= 8:
+            raise ValueError(f"a classic CAN frame carries 0..8 bytes, not {n_data}")
+        stuffable = 34 + 8 * n_data
+        return 47 + 8 * n_data + (stuffable - 1) // 4, 0
+    size = fd_dlc_size(n_data)
+    crc_bits = 17 if size <= 16 else 21
+    arb = 17 + (17 - 1) // 4                     # dynamic stuffing in the arbitration field
+    data_dyn = 1 + 4 + 8 * size                  # ESI, DLC, data: dynamic stuffing
+    data = data_dyn + (data_dyn - 1) // 4 + 4 + crc_bits + math.ceil((4 + crc_bits) / 4) + 1
+    tail = 12
+    if brs:
+        return arb + tail, data
+    return arb + tail + data, 0
+
+
+def frame_time_s(n_data: int, bitrate: int, *, fd: bool = False, data_bitrate: int | None = None) -> float:
+    """Seconds one data frame occupies the bus (worst-case stuffing); FD with bitrate switch when
+    ``data_bitrate`` is given and differs from ``bitrate``."""
+    brs = bool(fd and data_bitrate and data_bitrate != bitrate)
+    nominal, data = frame_bits(n_data, fd=fd, brs=brs)
+    return nominal / bitrate + (data / data_bitrate if brs else 0.0)
+
