@@ -1,3 +1,4 @@
+"""Fixtures of the frame-simulator tests: the Table 2 truth camera and geometry."""
 import pytest
 
 from host.calibration.models import TABLE2_TRUE_INTRINSICS
