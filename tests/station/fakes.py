@@ -130,7 +130,8 @@ class RenderingSensor:
 
     name = "rendering_sensor"
 
-    def __init__(self, control, serial="SN-SIM-1", camera=None, extrinsics=None):
+    def __init__(self, control, serial="SN-SIM-1", camera=None, extrinsics=None,
+                 deterministic=False):
         from host.calibration.models import TABLE2_TRUE_INTRINSICS
         from host.calibration.simulation import TABLE2_TRUE_EXTRINSICS
 
@@ -145,6 +146,7 @@ class RenderingSensor:
         self.is_open = False
         self.session = "default"
         self.unlocked = False
+        self.deterministic = deterministic   # noise seeded by the pose, not the frame count
 
     def open(self):
         self.is_open = True
@@ -177,7 +179,9 @@ class RenderingSensor:
         ox, oz = st["table"]["omega_x_deg"], st["table"]["omega_z_deg"]
         temps = [st["heaters"][str(k)]["temp_c"] for k in (1, 2, 3)]
         self.n_frames += 1
-        f = render_frame(self.camera, self.extrinsics, temps, ox, oz, seed=self.n_frames,
+        seed = (int(round(ox * 100)) * 100003 + int(round(oz * 100))) if self.deterministic \
+            else self.n_frames
+        f = render_frame(self.camera, self.extrinsics, temps, ox, oz, seed=seed % (1 << 31),
                          windows=windows)
         if windows:
             self.bytes_read += sum(w.width * w.height * 2 for w in windows)
