@@ -11,6 +11,7 @@ import json
 import os
 from pathlib import Path
 
+from host.calibration.obsio import read_text
 from host.errors import InputError
 from reports import export
 from reports.batch import build_batch_document, parse_control_limits
@@ -117,12 +118,7 @@ def load_control_limits(path: str | Path | None) -> dict:
     import yaml
 
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError("no such file", path=str(p)) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read: {exc}", path=str(p)) from exc
+    text = read_text(p)
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:

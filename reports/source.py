@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
+from host.calibration.obsio import read_text
 from host.errors import InputError
 from host.station.record import RunRecord, sha256_file
 
@@ -154,12 +155,7 @@ def load_run(run_dir: str | Path) -> RunData:
     """Read a run directory's record.json and check its attachments (never writes)."""
     d = Path(run_dir)
     p = d / "record.json"
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError("no record.json in the run directory", path=str(d)) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read: {exc}", path=str(p)) from exc
+    text = read_text(p)
     try:
         rec = RunRecord.model_validate_json(text)
     except ValidationError as exc:
