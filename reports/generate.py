@@ -4,6 +4,7 @@ atomically into the run directory (or ``<runs_dir>/batches/<batch_id>/`` for a b
 
     render_run(run_dir, formats, db_path=None)          -> {format: [paths]}
     render_batch(batch_id, db_path, runs_dir, formats)  -> {format: [paths]}
+    render_after_run / render_after_batch: the same for the station (a problem is returned, not raised)
 """
 from __future__ import annotations
 
@@ -182,3 +183,23 @@ def batch_json(batch_id: str, runs: list[RunData]) -> str:
     return json.dumps({"schema": "irhs.batch_report/1", "batch_id": batch_id, "n_units": len(units),
                        "n_pass": n_pass, "yield": n_pass / len(units) if units else None,
                        "units": units}, indent=2) + "\n"
+
+
+def render_after_run(run_dir: str | Path, formats, db_path: str | Path | None = None
+                     ) -> tuple[dict[str, list[Path]], str | None]:
+    """For the station at the end of a run: :func:`render_run`, but a report problem is returned
+    as a one-line message (for a warning event) instead of raised - the run's verdict and stored
+    data do not depend on its reports, which ``irhs report`` can regenerate later."""
+    try:
+        return render_run(run_dir, formats, db_path), None
+    except Exception as exc:  # noqa: BLE001 - reported to the caller, never lost
+        return {}, f"report of {Path(run_dir).name} failed: {type(exc).__name__}: {exc}"
+
+
+def render_after_batch(batch_id: str, db_path: str | Path, runs_dir: str | Path, formats
+                       ) -> tuple[dict[str, list[Path]], str | None]:
+    """:func:`render_batch` for the station at the end of a batch (see :func:`render_after_run`)."""
+    try:
+        return render_batch(batch_id, db_path, runs_dir, formats), None
+    except Exception as exc:  # noqa: BLE001
+        return {}, f"batch report of {batch_id} failed: {type(exc).__name__}: {exc}"

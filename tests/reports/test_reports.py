@@ -340,3 +340,14 @@ def test_an_invalid_record_is_an_input_error(tmp_path, capsys):
                  str(d)]) == 2
     err = capsys.readouterr().err
     assert "record.json" in err and "not a valid run record" in err
+
+
+def test_station_wrappers_return_a_problem_instead_of_raising(stored, tmp_path):
+    written, err = generate.render_after_run(tmp_path / "no-such-run", ["html"])
+    assert written == {} and "no-such-run" in err and "InputError" in err
+    d = tmp_path / "copy"
+    shutil.copytree(_run_dir(stored, 0), d)
+    written, err = generate.render_after_run(d, ["html", "junit"])
+    assert err is None and written["html"][0].is_file() and written["junit"][0].is_file()
+    written, err = generate.render_after_batch("NOPE", stored["db"], stored["runs_dir"], ["html"])
+    assert written == {} and "NOPE" in err
