@@ -12,6 +12,7 @@ import time
 
 
 
+from drivers.errors import HardwareFault
 from host.errors import InputError
 from host.station.engine import Step
 from host.station.record import UploadInfo, now_iso
@@ -34,48 +35,61 @@ def block_for_result(ctx, res_or_model, mre_px: float | None = None) -> bytes:
     return paramblock.encode(ctx.record.dut_id, model, meta)
 
 
-def _active_is(ctx, block: bytes) -> str:
-    """'new', 'old' or 'unknown': which block the unit has active now."""
+def _active_is(ctx, block: bytes, old_crc: int | None) -> str:
+    """'new', 'old', 'none' (uncalibrated) or 'unknown': which block the unit has active now."""
+    from drivers.interfaces import StoreStatus
+    from host import paramblock
+
     try:
-        active = bytes(ctx.hw.sensor.read_active_block())
+        st = ctx.hw.sensor.parameter_state()
     except Exception:  # noqa: BLE001 - best effort, reported as unknown
         return "unknown"
-    return "new" if active == block else "old"
+    if st.status is StoreStatus.UNCALIBRATED:
+        return "none"
+    if st.active_crc32 == paramblock.decode(block).crc32:
+        return "new"
+    return "old" if st.active_crc32 == old_crc else "unknown"
+
+
+def _is_reset(exc) -> bool:
+    return isinstance(exc, HardwareFault) and getattr(exc, "fault", None) == "sensor_reset"
 
 
 def upload_block(ctx, block: bytes, *, result_run_id: str | None) -> UploadInfo:
+    """Upload with read-back and commit. A unit reset during any step is survived: the unit's
+    store is read (it keeps the old block or the new one, the record says which), the serial is
+    checked again and the upload is repeated, up to ``steps.upload.retries`` times."""
     from host import paramblock
 
     sensor = ctx.hw.sensor
     ctx.run_dir.write_bytes("block.bin", block)
     crc = paramblock.decode(block).crc32
     ctx.step.data.update(block_crc32=crc, block_bytes=len(block))
-    try:
-        sensor.enter_session("programming")
-        sensor.unlock()
-        sensor.write_staged_block(block)
-        readback = bytes(sensor.read_staged_block())
-        equal = readback == block
-        ctx.measure("upload.readback_equal", 1.0 if equal else 0.0, units="bool", low=1.0,
-                    description=f"staged block read back: {len(readback)} bytes")
-        if not equal:
-            ctx.fail("the staged block read back differs from the block written: not committed",
-                     "upload.readback_equal")
-        state = sensor.commit_staged_block()
-        active = bytes(sensor.read_active_block())
-        ctx.measure("upload.active_equal", 1.0 if active == block else 0.0, units="bool", low=1.0,
-                    description=f"active slot {state.active_slot}, sequence {state.active_sequence}")
-        if active != block:
-            ctx.fail("after commit the unit's active block is not the uploaded one",
-                     "upload.active_equal")
-    except BaseException:
-        ctx.step.data["active_block_after_failure"] = _active_is(ctx, block)
-        raise
-    finally:
+    before = sensor.parameter_state()
+    old_crc = before.active_crc32
+    resets = []
+    tries = ctx.cfg.step("upload").retries + 1
+    for attempt in range(1, tries + 1):
         try:
-            sensor.enter_session("default")
-        except Exception:  # noqa: BLE001 - the unit may be resetting; the next step re-identifies
-            pass
+            state = _upload_once(ctx, block)
+            break
+        except BaseException as exc:
+            kept = _active_is(ctx, block, old_crc)
+            ctx.step.data["active_block_after_failure"] = kept
+            if not _is_reset(exc) or attempt == tries:
+                raise
+            resets.append({"during": getattr(exc, "during", None), "kept": kept})
+            ctx.step.data["resets"] = resets
+            ctx.emit("warning", f"unit reset during the upload ({getattr(exc, 'during', '?')}); "
+                     f"it kept the {kept} block; uploading again ({attempt}/{tries - 1})")
+            ident = sensor.identify()
+            if ident.serial != ctx.record.dut_id:
+                ctx.fail(f"after the reset the unit reports serial {ident.serial!r}")
+        finally:
+            try:
+                sensor.enter_session("default")
+            except Exception:  # noqa: BLE001 - the unit may be resetting; the next call re-checks
+                pass
     up = UploadInfo(block_sha256=hashlib.sha256(block).hexdigest(), block_crc32=crc,
                     block_bytes=len(block), slot=state.active_slot, sequence=state.active_sequence,
                     readback_equal=True, committed=True, time=now_iso(),
@@ -86,6 +100,28 @@ def upload_block(ctx, block: bytes, *, result_run_id: str | None) -> UploadInfo:
                                     ctx.state.get("coefficient_set_id"), up, ctx.record.station_id,
                                     ctx.record.operator)
     return up
+
+
+def _upload_once(ctx, block: bytes):
+    sensor = ctx.hw.sensor
+    sensor.enter_session("programming")
+    sensor.unlock()
+    sensor.write_staged_block(block)
+    readback = bytes(sensor.read_staged_block())
+    equal = readback == block
+    ctx.measure("upload.readback_equal", 1.0 if equal else 0.0, units="bool", low=1.0,
+                description=f"staged block read back: {len(readback)} bytes")
+    if not equal:
+        ctx.fail("the staged block read back differs from the block written: not committed",
+                 "upload.readback_equal")
+    state = sensor.commit_staged_block()
+    active = bytes(sensor.read_active_block())
+    ctx.measure("upload.active_equal", 1.0 if active == block else 0.0, units="bool", low=1.0,
+                description=f"active slot {state.active_slot}, sequence {state.active_sequence}")
+    if active != block:
+        ctx.fail("after commit the unit's active block is not the uploaded one",
+                 "upload.active_equal")
+    return state
 
 
 # ------------------------------------------------------------------------------ the sequence
