@@ -5,7 +5,6 @@ station:
   station_id: BENCH-A
   runs_dir: /var/lib/irhs/runs
   database: /var/lib/irhs/station.sqlite
-  reports_dir: /var/lib/irhs/reports
   report_formats: [html, pdf, json, junit]
 
 hardware:

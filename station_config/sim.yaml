@@ -6,7 +6,6 @@ station:
   station_id: SIM-STATION-01
   runs_dir: runs
   database: runs/station.sqlite
-  reports_dir: runs/reports
   report_formats: [html, pdf, json]
 
 simulator:

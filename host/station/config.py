@@ -40,8 +40,10 @@ class StationSection(_Model):
     station_id: str = Field(min_length=1)
     runs_dir: str = "runs"                       # one directory per unit run below this
     database: str = "runs/station.sqlite"        # SQLite results store
-    reports_dir: str = "runs/reports"
-    report_formats: tuple[Literal["html", "pdf", "json", "junit"], ...] = ("html", "pdf", "json")
+    #: written at the end of every run (into its run directory) and of every batch
+    #: (``<runs_dir>/batches/<batch_id>/``) by ``reports``; ``irhs report`` regenerates them
+    report_formats: tuple[Literal["html", "pdf", "json", "junit", "csv", "ocam"], ...] = (
+        "html", "pdf", "json")
 
 
 class DeviceSection(_Model):

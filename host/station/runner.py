@@ -174,7 +174,39 @@ class Station:
             eng.run(mod.steps())
         finally:
             self.events.detach()
+        self._reports_of_run(rd)
         return rec
+
+    def _reports_of_run(self, rd: RunDir) -> None:
+        formats = self.cfg.station.report_formats
+        if not formats:
+            return
+        try:
+            from reports.generate import render_after_run
+        except ImportError as exc:
+            self.events.emit("warning", f"reports not available: {exc}")
+            return
+        written, problem = render_after_run(rd.path, formats, self.db_path)
+        if problem:
+            self.events.emit("warning", problem)
+        else:
+            self.events.emit("info", f"reports: {', '.join(sorted(written))} in {rd.path}")
+
+    def _reports_of_batch(self, batch_id: str) -> None:
+        formats = [f for f in self.cfg.station.report_formats if f != "ocam"]
+        if not formats:
+            return
+        try:
+            from reports.generate import render_after_batch
+        except ImportError as exc:
+            self.events.emit("warning", f"reports not available: {exc}")
+            return
+        written, problem = render_after_batch(batch_id, self.db_path, self.runs_dir, formats)
+        if problem:
+            self.events.emit("warning", problem)
+        else:
+            self.events.emit("info", f"batch reports: {', '.join(sorted(written))} in "
+                             f"{self.runs_dir / 'batches' / batch_id}")
 
     def run_batch(self, sequence: str, serials: list[str], *, operator: str,
                   state: dict | None = None) -> tuple[str, list[RunRecord]]:
@@ -196,6 +228,8 @@ class Station:
             self.store.end_batch(batch_id, n_pass)
             self.events.emit("batch_end", f"batch {batch_id}: {n_pass}/{len(serials)} PASS",
                              batch_id=batch_id)
+        if records:
+            self._reports_of_batch(batch_id)
         return batch_id, records
 
 

@@ -6,7 +6,7 @@ simulators started by the test, with the in-process rendering sensor double.
 import json
 import sys
 
-from host.station.config import load_config
+from host.station.config import parse_config
 from host.station.events import EventLog
 from host.station.runner import Station
 from tests.station.fakes import RenderingSensor
@@ -15,7 +15,9 @@ from tests.station.fakes import RenderingSensor
 def main():
     eps, runs, serial = sys.argv[1], sys.argv[2], sys.argv[3]
     resume = sys.argv[4] if len(sys.argv) > 4 else None
-    loaded = load_config("station_config/sim.yaml", check_drivers=False)
+    text = open("station_config/sim.yaml").read().replace("report_formats: [html, pdf, json]",
+                                                          "report_formats: []")
+    loaded = parse_config(text, "station_config/sim.yaml", check_drivers=False)
     with Station(loaded, runs_dir=runs, sim_endpoints=json.load(open(eps)),
                  sensor=lambda c: RenderingSensor(c, serial=serial, deterministic=True),
                  events=EventLog(terminal=None)) as st:

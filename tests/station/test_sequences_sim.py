@@ -15,7 +15,10 @@ from host.station.runner import Station
 from tests.station.fakes import RenderingSensor
 from tests.station.simrig import TriggerLog, assert_sim_safe, sigint_soon
 
-SIM_YAML = open("station_config/sim.yaml").read()
+SIM_YAML_FULL = open("station_config/sim.yaml").read()
+# reports are the reports area's; the station tests only check that they are produced (one test)
+SIM_YAML = SIM_YAML_FULL.replace("report_formats: [html, pdf, json]", "report_formats: []")
+assert SIM_YAML != SIM_YAML_FULL
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +57,7 @@ def _run(st, serial="SN-SIM-1", sequence="calibrate"):
 
 
 def test_calibrate_passes_and_stores_everything(station, sims):
-    st = station()
+    st = station(SIM_YAML_FULL.replace("report_formats: [html, pdf, json]", "report_formats: [json]"))
     rec = _run(st)
     assert rec.outcome is Outcome.PASS, rec.failure
     assert_sim_safe(sims.control)
@@ -94,6 +97,8 @@ def test_calibrate_passes_and_stores_everything(station, sims):
     finally:
         s.close()
     assert rec.cycle_time["virtual_s"] > 600     # thermal wait + 684-pose sweep, virtual
+    assert (rd / "report.json").is_file()        # written by reports at the end of the run
+    assert list((st.runs_dir / "batches").glob("*/batch.json"))
 
 
 def test_wrong_serial_fails_before_any_heat(station, sims):
