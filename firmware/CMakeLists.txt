@@ -67,3 +67,11 @@ if(IRHS_BUILD_TESTS)
   irhs_test(test_fuzz irhsfw_static)
   add_test(NAME fuzz_100k COMMAND test_fuzz ${GOLDEN} 100000)
 endif()
+
+# Host benchmark of the camera model (bench/bench_firmware.py runs it from the release tree).
+add_executable(bench_camera bench/bench_camera.c)
+target_link_libraries(bench_camera PRIVATE irhsfw_static)
+target_compile_options(bench_camera PRIVATE ${IRHS_WARN})
+add_executable(bench_camera_float bench/bench_camera.c)
+target_link_libraries(bench_camera_float PRIVATE irhsfw_float)
+target_compile_options(bench_camera_float PRIVATE ${IRHS_WARN})

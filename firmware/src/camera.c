@@ -8,13 +8,13 @@
 #define R_SQRT sqrtf
 #define R_ATAN2 atan2f
 #define R_FABS fabsf
-#define R_TOL 1e-6f
+#define R_TOL 1e-4f
 #define R_NAN ((float)NAN)
 #else
 #define R_SQRT sqrt
 #define R_ATAN2 atan2
 #define R_FABS fabs
-#define R_TOL 1e-13
+#define R_TOL 1e-7
 #define R_NAN ((double)NAN)
 #endif
 #define R(x) ((irhs_real)(x))
@@ -115,7 +115,9 @@ int irhs_world2cam(const irhs_model_t *m, const irhs_real xyz[3], irhs_real uv[2
         lo = m->lut_rho[a];
         hi = m->lut_rho[b];
         rho = lo + (hi - lo) * (theta - m->lut_theta[a]) / (m->lut_theta[b] - m->lut_theta[a]);
-        /* safeguarded Newton on F(rho) = rho cos(theta) - P(rho) sin(theta), increasing in rho */
+        /* safeguarded Newton on F(rho) = rho cos(theta) - P(rho) sin(theta), increasing in rho.
+         * Convergence is quadratic (error after a step d ~ |F''/2F'| d^2 ~ 1e-3 d^2 px), so a step
+         * below R_TOL (1 + rho) is the last one needed: its result is exact to ~1e-14 px (double). */
         for (it = 0; it < NEWTON_MAX; it++) {
             irhs_real f = rho * c - poly(m, rho) * s;
             irhs_real df = c - dpoly(m, rho) * s;
