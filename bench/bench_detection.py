@@ -129,6 +129,7 @@ def main(argv=None):
     stats = {m: {"err": [], "phase": [], "found": 0, "matched": 0, "false": 0, "trunc_acc": 0,
                  "near": 0, "ms": [], "obs": []} for m in METHODS}
     n_vis = n_trunc = n_near = 0
+    n_spots = []
     pred_err = []
     crbs = []
     render_ms = []
@@ -144,6 +145,7 @@ def main(argv=None):
         n_vis += len(vis)
         n_trunc += sum(t.state.startswith("truncated") for t in truth)
         n_near += sum(t.state == "near_edge" for t in truth)
+        n_spots.append(sum(t.state != "not_imaged" for t in truth))
         for t in vis:
             if np.isfinite(pred[t.target - 1]).all():
                 pred_err.append(np.hypot(*(pred[t.target - 1] - np.array(t.uv))))
@@ -230,7 +232,10 @@ def main(argv=None):
           f"{sd['matched']}/{n_vis}, false {sd['false']}, truncated accepted {sd['trunc_acc']} "
           f"({'met' if ok else 'NOT met'})")
     print(f"  goal: speed paper <= 1 ms, default <= 3 ms (median): "
-          f"{np.median(stats['paper']['ms']):.2f} ms, {np.median(sd['ms']):.2f} ms")
+          f"{np.median(stats['paper']['ms']):.2f} ms, {np.median(sd['ms']):.2f} ms "
+          f"(95th percentile {np.percentile(stats['paper']['ms'], 95):.2f} ms, "
+          f"{np.percentile(sd['ms'], 95):.2f} ms; frames with 3 spots: default median "
+          f"{np.median([t for t, k in zip(sd['ms'], n_spots) if k == 3]):.2f} ms)")
     print(f"  wall time {wall:.1f} s")
 
     if args.no_calibrate:

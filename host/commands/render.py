@@ -46,7 +46,10 @@ def run(args) -> int:
         raise InputError("needs an 'extrinsics' block (mount and target positions) to place the "
                          "targets", path=args.model, field="extrinsics")
     K = len(extrinsics.targets)
-    temps = tuple(args.temps) if args.temps else tuple(DEFAULT_TEMPS_C[:K]) + (DEFAULT_TEMPS_C[-1],) * max(0, K - 3)
+    if args.temps:
+        temps = tuple(args.temps)
+    else:   # D1..D3's defaults; any further target at the last one's temperature
+        temps = tuple(DEFAULT_TEMPS_C[:K]) + (DEFAULT_TEMPS_C[-1],) * max(0, K - 3)
     if len(temps) != K:
         raise InputError(f"needs one temperature per target ({K})", field="--temps", value=list(temps))
     if any(not (-50.0 <= t <= 1000.0) for t in temps):

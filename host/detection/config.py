@@ -12,11 +12,12 @@ from host.calibration.models import FOCAL_MM, PITCH_UM, SENSOR_HEIGHT, SENSOR_WI
 class ImageGeometry:
     """Where the blind centre and the lens image edge are, roughly: circles of radius
     ``blind_radius_px`` and ``lens_radius_px`` about ``centre_uv``. From the lens design by default
-    (equidistant, f = 2.3 mm / 17 um, 30 and 90 deg); :meth:`from_model` for a better model."""
+    (equidistant, f = 2.3 mm / 17 um, 30 and 90 deg); :meth:`from_model` for a better model;
+    a radius of None: no such edge (:meth:`no_edges` for images without either)."""
 
     centre_uv: tuple = ((SENSOR_WIDTH - 1) / 2.0, (SENSOR_HEIGHT - 1) / 2.0)
-    blind_radius_px: float = FOCAL_MM * 1000.0 / PITCH_UM * np.radians(30.0)
-    lens_radius_px: float = FOCAL_MM * 1000.0 / PITCH_UM * np.radians(90.0)
+    blind_radius_px: float | None = FOCAL_MM * 1000.0 / PITCH_UM * np.radians(30.0)
+    lens_radius_px: float | None = FOCAL_MM * 1000.0 / PITCH_UM * np.radians(90.0)
     width: int = SENSOR_WIDTH
     height: int = SENSOR_HEIGHT
     uncertainty_px: float = 8.0              # how far the true edges may be from these circles
@@ -32,6 +33,11 @@ class ImageGeometry:
             rb, rl = (model.f_px * np.radians(a) for a in (blind_field_deg, lens_field_max_deg))
         return cls((float(model.u0), float(model.v0)), rb, rl, model.width, model.height,
                    float(uncertainty_px))
+
+    @classmethod
+    def no_edges(cls, centre_uv=((SENSOR_WIDTH - 1) / 2.0, (SENSOR_HEIGHT - 1) / 2.0)):
+        """No blind centre and no lens edge (only ``centre_uv`` for the radial order)."""
+        return cls(tuple(centre_uv), None, None)
 
     def radial_px(self, u, v):
         return float(np.hypot(u - self.centre_uv[0], v - self.centre_uv[1]))

@@ -17,16 +17,42 @@ from host.detection.types import Rejection, Spot
 
 def estimate_noise_counts(img: np.ndarray) -> float:
     """Robust per-pixel noise sigma (temporal + fixed pattern) from horizontal neighbour
-    differences (MAD over a sparse grid of rows and pixel pairs, ~10k differences for a full frame):
+    differences (MAD over a sparse grid of rows and pixel pairs, ~4k differences for a full frame):
     spots, edges and defects barely move the median."""
     f = np.asarray(img, np.float32)
-    step = max(1, int(np.sqrt(f.size / 10000.0)))
+    step = max(1, int(np.sqrt(f.size / 4000.0)))
     d = (f[::step, 1::2] - f[::step, 0:-1:2][:, :f[::step, 1::2].shape[1]]).ravel()
     if d.size < 8:
         return 1.0
     med = np.median(d)
     s = 1.4826 * float(np.median(np.abs(d - med))) / np.sqrt(2.0)
     return max(s, 0.3)   # quantisation floor (1/sqrt(12) counts)
+
+
+def connected_components(mask: np.ndarray):
+    """8-connected components of a boolean mask with OpenCV. Returns (n including the background
+    label 0, labels (H, W) int32, stats (n, 5) int: x, y, width, height, area as OpenCV's
+    CC_STAT_*). The statistics come from the mask's pixels (numpy), which for the sparse masks of
+    spot detection is ~10x faster than ``connectedComponentsWithStats`` over the whole image."""
+    n, labels = cv2.connectedComponents(mask.view(np.uint8), connectivity=8)
+    stats = np.zeros((n, 5), np.int64)
+    idx = np.flatnonzero(mask)
+    if n > 1 and idx.size:
+        lab = labels.ravel()[idx]
+        rows, cols = np.divmod(idx, mask.shape[1])
+        big = np.iinfo(np.int64).max
+        x0 = np.full(n, big)
+        y0 = np.full(n, big)
+        x1 = np.full(n, -1)
+        y1 = np.full(n, -1)
+        np.minimum.at(x0, lab, cols)
+        np.minimum.at(y0, lab, rows)
+        np.maximum.at(x1, lab, cols)
+        np.maximum.at(y1, lab, rows)
+        stats[1:, 0], stats[1:, 1] = x0[1:], y0[1:]
+        stats[1:, 2], stats[1:, 3] = x1[1:] - x0[1:] + 1, y1[1:] - y0[1:] + 1
+        stats[:, 4] = np.bincount(lab, minlength=n)
+    return n, labels, stats
 
 
 # ----------------------------------------------------------------------------------------------
@@ -43,9 +69,10 @@ def locate_paper(img, config: DetectionConfig = DetectionConfig(), origin=(0, 0)
         raise ValueError(f"frame must be 2-D, got shape {f.shape}")
     H, W = f.shape
     ff = f.astype(np.float32)
-    T = float(ff.mean() + config.paper_k_sigma * ff.std())
+    mean, std = cv2.meanStdDev(ff)
+    T = float(mean[0, 0] + config.paper_k_sigma * std[0, 0])
     mask = ff >= T
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=8)
+    n, labels, stats = connected_components(mask)
     idx = np.flatnonzero(mask)
     lab = labels.ravel()[idx]
     val = ff.ravel()[idx].astype(np.float64)
@@ -59,7 +86,7 @@ def locate_paper(img, config: DetectionConfig = DetectionConfig(), origin=(0, 0)
     cands, rejected = [], []
     for i in range(1, n):
         u, v = su[i] / s[i] + c0, sv[i] / s[i] + r0
-        area = int(stats[i, cv2.CC_STAT_AREA])
+        area = int(stats[i, 4])
         if not (config.paper_min_area <= area <= config.paper_max_area):
             rejected.append(Rejection(float(u), float(v), "size"))
             continue
@@ -144,9 +171,11 @@ def _aperture_centroid(s, du, dv, ou, ov, R, iterations=6):
 def locate_default(img, config: DetectionConfig = DetectionConfig(), origin=(0, 0)):
     """The station's detector. Candidates: a 7x7 white top-hat (removes the background, its
     gradient and the blind/lens edges) above ``detect_k_sigma`` noise sigmas. Each candidate: a
-    robust plane fitted to a ring around a (2R+1)^2 window at the peak, subtracted; dead pixels in the
-    window (and hot pixels found as isolated spikes) repaired from their neighbours; centre = centroid of the background-free window, the
-    window re-centred until it settles (or a Gaussian fit, ``refine="gaussian"``). Rejections:
+    robust plane fitted to a ring around a (2R+1)^2 window at the peak, subtracted; dead pixels in
+    the window (and hot pixels found as isolated spikes) repaired from their neighbours; the window
+    re-centred until the spot is in its centre pixel; the centre = the overlap-weighted aperture
+    centroid (``refine="centroid"``, :func:`_aperture_centroid`), or the window's plain centroid
+    (``"window"``), or a Gaussian fit (``"gaussian"``). Rejections:
     truncated by the window/sensor border, non-flat ring (blind/lens edge, a neighbour), saturated,
     hot pixel, merged, too faint; each with its reason."""
     f = np.asarray(img)
@@ -157,7 +186,7 @@ def locate_default(img, config: DetectionConfig = DetectionConfig(), origin=(0, 
     sigma = config.noise_sigma_counts or estimate_noise_counts(ff)
     th = cv2.morphologyEx(ff, cv2.MORPH_TOPHAT, _TOPHAT_KERNEL, borderType=cv2.BORDER_REPLICATE)
     mask = th > max(config.detect_k_sigma * sigma, config.min_peak_counts)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=8)
+    n, labels, stats = connected_components(mask)
     c0, r0 = origin
     R, Wr = config.window_radius_px, config.ring_width_px
     nbox, DU, DV, RING = _ring_design(R, Wr)
@@ -180,6 +209,9 @@ def locate_default(img, config: DetectionConfig = DetectionConfig(), origin=(0, 
             rejected.append(Rejection(float(pc + c0), float(pr + r0), "hot_pixel"))
             spikes.append((pr, pc))
             continue
+        if max(w, h) > 2 * (2 * R + 1):        # larger than two spot windows: an edge, a sliver
+            rejected.append(Rejection(float(pc + c0), float(pr + r0), "extended"))
+            continue
         maxima = (sub >= cv2.dilate(sub, _3X3)) & (sub > config.merged_peak_ratio * sub.max())
         mr, mc = np.nonzero(maxima)
         others = []
@@ -194,6 +226,9 @@ def locate_default(img, config: DetectionConfig = DetectionConfig(), origin=(0, 
             rejected.append(Rejection(float(pc + c0), float(pr + r0), "merged"))
             for a, b in others:
                 rejected.append(Rejection(float(b + c0), float(a + r0), "merged"))
+            continue
+        if max(w, h) > 2 * R + 1:              # one maximum, but larger than a spot window
+            rejected.append(Rejection(float(pc + c0), float(pr + r0), "extended"))
             continue
         peaks.append((pr, pc, int(area)))
     spike_mask = np.zeros(ff.shape, bool)
@@ -257,9 +292,11 @@ def locate_default(img, config: DetectionConfig = DetectionConfig(), origin=(0, 
                 reason = "hot_pixel"
             elif (win[~dead] >= config.saturation_counts).any():
                 reason = "saturated"
-            elif abs(geo.radial_px(u_c + ou, v_c + ov) - geo.blind_radius_px) < edge_px:
+            elif (geo.blind_radius_px is not None
+                  and abs(geo.radial_px(u_c + ou, v_c + ov) - geo.blind_radius_px) < edge_px):
                 reason = "truncated_blind"
-            elif abs(geo.radial_px(u_c + ou, v_c + ov) - geo.lens_radius_px) < edge_px:
+            elif (geo.lens_radius_px is not None
+                  and abs(geo.radial_px(u_c + ou, v_c + ov) - geo.lens_radius_px) < edge_px):
                 reason = "truncated_lens"
             elif rms > config.flatness_k_sigma * sigma:
                 reason = "background_not_flat"

@@ -11,6 +11,7 @@ REJECTION_REASONS = (
     "saturated",            # a pixel of the spot is at the ADC's full scale
     "merged",               # two spots touch or overlap: neither centre can be trusted
     "hot_pixel",            # a single-pixel spike, not an optical spot
+    "extended",             # a bright structure larger than a spot window (an edge sliver)
     "too_faint",            # below the signal floor
     "size",                 # paper method: component size outside the target range
     "grey_level",           # paper method: not among the brightest components

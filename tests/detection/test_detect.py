@@ -24,6 +24,9 @@ def _err(res, frame):
             for t, s in res.matched().items()}
 
 
+SYNTH = DetectionConfig(geometry=ImageGeometry.no_edges())   # synthetic images: no blind/lens
+
+
 def _blob(shape, spots, bg=2000.0, sigma=0.9, noise=1.5, seed=0):
     """Synthetic frame: Gaussian spots (u, v, amplitude) on a flat background with noise."""
     rng = np.random.default_rng(seed)
@@ -118,22 +121,22 @@ def test_saturated_spot_is_rejected_and_reported(cam, ext):
 
 def test_merged_spots_are_rejected():
     img = _blob((60, 60), [(28, 30, 3000), (31.5, 30, 3000)])
-    res = detect(img, "default", {1: (28, 30), 2: (31.5, 30)})
+    res = detect(img, "default", {1: (28, 30), 2: (31.5, 30)}, SYNTH)
     assert not res.spots
     assert any(r.reason == "merged" for r in res.rejected) or \
         any(r.reason == "background_not_flat" for r in res.rejected)
     img2 = _blob((60, 60), [(25, 30, 3000), (31, 31, 2500)])   # separate peaks, overlapping windows
-    res2 = detect(img2, "default", {1: (25, 30), 2: (31, 31)})
+    res2 = detect(img2, "default", {1: (25, 30), 2: (31, 31)}, SYNTH)
     assert not res2.spots and [r.reason for r in res2.rejected] == ["merged", "merged"]
 
 
 def test_too_faint_and_not_flat_background():
     faint = _blob((60, 60), [(30, 30, 60)], noise=1.0)
-    res = detect(faint, "default", config=DetectionConfig(noise_sigma_counts=1.0))
+    res = detect(faint, "default", config=SYNTH.replace(noise_sigma_counts=1.0))
     assert [r.reason for r in res.rejected] == ["too_faint"] and "no_targets" in res.flags
     step = _blob((60, 60), [(30.2, 30, 3000)])
     step[:, 32:] += 200                     # an edge through the spot's ring, far from the blind area
-    res = detect(step, "default")
+    res = detect(step, "default", config=SYNTH)
     assert [r.reason for r in res.rejected] == ["background_not_flat"]
 
 
@@ -157,10 +160,10 @@ def test_glints_are_not_matched(cam, ext):
 
 def test_ambiguous_prediction_rejects_the_frame():
     img = _blob((80, 80), [(30, 40, 3000), (44, 40, 3000)])
-    res = detect(img, "default", {1: (37.0, 40.0)})        # both spots 7 px from the prediction
+    res = detect(img, "default", {1: (37.0, 40.0)}, SYNTH)   # both spots 7 px from it
     assert res.matched() == {} and "ambiguous" in res.flags
     assert sorted(r.reason for r in res.rejected) == ["ambiguous", "ambiguous"]
-    ok = detect(img, "default", {1: (31.0, 40.0), 2: (44.5, 40.0)})
+    ok = detect(img, "default", {1: (31.0, 40.0), 2: (44.5, 40.0)}, SYNTH)
     assert sorted(ok.matched()) == [1, 2]
 
 
@@ -195,7 +198,7 @@ def test_windowed_detection_equals_full_frame(cam, ext):
     res = detect_windows(px, wins, "default", _pred(f), cfg).matched()
     assert sorted(res) == [1, 2, 3]
     for t in res:
-        assert res[t].u == pytest.approx(full[t].u, abs=0.02) and res[t].v == pytest.approx(full[t].v, abs=0.02)
+        assert np.hypot(res[t].u - full[t].u, res[t].v - full[t].v) < 0.02
     one = detect(px[0], "default", None, cfg, origin=(wins[0].col0, wins[0].row0))
     assert one.spots[0].u == pytest.approx(res[1].u, abs=1e-9)
 
@@ -221,3 +224,25 @@ def test_defective_pixels_inside_a_spot_window_are_repaired(cam, ext):
     assert np.hypot(sp.u - ref.u, sp.v - ref.v) < 0.01
     assert any(r.reason == "hot_pixel" and (r.u, r.v) == (u + 3, v - 3) for r in res.rejected)
     assert sorted(res.matched()) == [1, 2, 3]
+
+
+def test_connected_components_stats_match_opencv():
+    import cv2
+
+    from host.detection.locate import connected_components
+
+    rng = np.random.default_rng(0)
+    mask = rng.random((60, 80)) > 0.93
+    mask[10:14, 20:30] = True
+    n, labels, stats = connected_components(mask)
+    n2, labels2, stats2, _ = cv2.connectedComponentsWithStats(mask.view(np.uint8), connectivity=8)
+    assert n == n2 and np.array_equal(labels, labels2)
+    assert np.array_equal(stats[1:], stats2[1:])
+
+
+def test_extended_structures_are_not_spots():
+    img = _blob((60, 60), [(20, 30, 3000)])
+    img[40:43, 10:40] += 500          # a bright 3 px wide bar: survives the top-hat, not a spot
+    res = detect(img, "default", {1: (20.0, 30.0)}, SYNTH)
+    assert sorted(res.matched()) == [1]
+    assert any(r.reason == "extended" for r in res.rejected)
