@@ -43,8 +43,10 @@ class CalibrationOptions:
     with ``refit_inliers``, dropped before a final plain least-squares solve.
     ``select_order``: choose N by held-out poses among ``order_candidates`` (see select_order).
     Tolerances are MINPACK's: ``gtol`` bounds the cosine between the residual vector and every
-    Jacobian column (1e-4 stops once the remaining image-space gain is far below the noise; the
-    target distances and camera offset lie in a long, nearly flat valley of the cost)."""
+    Jacobian column. 1e-3 is ~30x below the 1/sqrt(2n) of a random direction: it stops once the
+    remaining gain along any parameter is ~1e-6 of the cost, far below the noise, instead of
+    crawling along the long, nearly flat valleys of the target distances / camera offset
+    (noise-free data never meet it: they stop on ``xtol`` at machine precision)."""
 
     order: int = 4
     offset_form: str = "printed"
@@ -61,7 +63,7 @@ class CalibrationOptions:
     cv_folds: int = 5
     ftol: float = 1e-12
     xtol: float = 1e-12
-    gtol: float = 1e-4
+    gtol: float = 1e-3
     max_nfev: int = 5000
 
 

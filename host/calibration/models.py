@@ -55,6 +55,16 @@ def _theta_lut(poly_full, rho_max):
     return rho[: stop + 1], th[: stop + 1]
 
 
+def _cached_lut(model, poly_full):
+    """The model's theta(rho) table, built once per (frozen) model instance; rho up to 4x the
+    image diagonal."""
+    lut = object.__getattribute__(model, "_lut")
+    if lut is None:
+        lut = _theta_lut(poly_full, 4.0 * float(np.hypot(model.width, model.height)))
+        object.__setattr__(model, "_lut", lut)
+    return lut
+
+
 def _solve_rho(poly_full, lut, theta, clamp=False, cos_sin=None):
     """Smallest positive rho with field angle ``theta`` (rad); NaN where none (unless ``clamp``:
     then the branch end, used by the estimator to keep residuals finite). ``cos_sin`` may pass
@@ -260,11 +270,7 @@ class ScaramuzzaModel:
     def _theta_lut(self):
         """theta(rho) = atan2(rho, P(rho)) on the first monotone branch from rho = 0: the table
         that picks the smallest positive root of rho cos(theta) - P(rho) sin(theta) = 0."""
-        lut = object.__getattribute__(self, "_lut")
-        if lut is None:
-            lut = _theta_lut(self.poly_full(), 4.0 * float(np.hypot(self.width, self.height)))
-            object.__setattr__(self, "_lut", lut)
-        return lut
+        return _cached_lut(self, self.poly_full())
 
     def rho_of_theta(self, theta):
         """Smallest positive rho whose ray has field angle ``theta`` (radians); NaN where none."""
@@ -343,11 +349,7 @@ class OCamModel:
         return -np.asarray(self.ss, float)
 
     def _lut_get(self):
-        lut = object.__getattribute__(self, "_lut")
-        if lut is None:
-            lut = _theta_lut(self._poly_full(), 4.0 * float(np.hypot(self.width, self.height)))
-            object.__setattr__(self, "_lut", lut)
-        return lut
+        return _cached_lut(self, self._poly_full())
 
     def project(self, X_ocam):
         return self.project_jac(X_ocam, jac=False)

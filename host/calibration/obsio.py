@@ -341,6 +341,18 @@ def parse_model(text: str, path) -> ScaramuzzaModel | OCamModel:
     return parse_ocam_txt(text, path)
 
 
+def map_csv_through_model(model_path, csv_path, direction: str) -> str:
+    """``irhs project``/``unproject``: read MODEL and a CSV (``x,y,z`` rays for "project",
+    ``u,v`` pixels for "unproject") and return the output CSV text (``u,v`` / ``x,y,z``)."""
+    model = load_model(model_path)
+    cols_in, cols_out = (("x", "y", "z"), ("u", "v")) if direction == "project" else \
+        (("u", "v"), ("x", "y", "z"))
+    cols, _ = parse_numeric_csv(read_text(csv_path), str(csv_path), cols_in)
+    data = np.stack([cols[c] for c in cols_in], -1)
+    out = model.project(data)[0] if direction == "project" else model.unproject(data)
+    return format_numeric_csv(cols_out, out)
+
+
 def load_model(path) -> ScaramuzzaModel | OCamModel:
     return parse_model(read_text(path), str(path))
 

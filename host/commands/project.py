@@ -17,13 +17,7 @@ def add_arguments(parser):
 def run(args) -> int:
     import sys
 
-    import numpy as np
+    from host.calibration.obsio import map_csv_through_model
 
-    from host.calibration.obsio import format_numeric_csv, load_model, parse_numeric_csv, read_text
-
-    model = load_model(args.model)
-    cols, _ = parse_numeric_csv(read_text(args.rays), args.rays, ("x", "y", "z"))
-    X = np.stack([cols["x"], cols["y"], cols["z"]], -1)
-    uv, _valid = model.project(X)
-    sys.stdout.write(format_numeric_csv(("u", "v"), uv))
+    sys.stdout.write(map_csv_through_model(args.model, args.rays, "project"))
     return 0

@@ -16,12 +16,7 @@ def add_arguments(parser):
 def run(args) -> int:
     import sys
 
-    import numpy as np
+    from host.calibration.obsio import map_csv_through_model
 
-    from host.calibration.obsio import format_numeric_csv, load_model, parse_numeric_csv, read_text
-
-    model = load_model(args.model)
-    cols, _ = parse_numeric_csv(read_text(args.pixels), args.pixels, ("u", "v"))
-    rays = model.unproject(np.stack([cols["u"], cols["v"]], -1))
-    sys.stdout.write(format_numeric_csv(("x", "y", "z"), rays))
+    sys.stdout.write(map_csv_through_model(args.model, args.pixels, "unproject"))
     return 0

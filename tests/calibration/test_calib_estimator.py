@@ -129,11 +129,17 @@ def test_order_selection_by_held_out_poses():
 
 
 def test_finite_difference_jacobian_gives_the_same_solution():
+    """Same fit in image space (the parameters may stop at other points of the flat valleys)."""
     noisy, _ = simulate(0.5, 2)
     a = calibrate(noisy)
     b = calibrate(noisy, options=CalibrationOptions(jacobian="2-point"))
     assert b.converged
-    assert np.allclose(a.predict(noisy), b.predict(noisy), atol=1e-3)
+    assert b.mre_px == pytest.approx(a.mre_px, rel=1e-3)
+    assert np.allclose(a.predict(noisy), b.predict(noisy), atol=0.05)
+    _, clean = simulate(0.0, 0)
+    a = calibrate(clean)
+    b = calibrate(clean, options=CalibrationOptions(jacobian="2-point"))
+    assert np.allclose(a.intrinsics.params, b.intrinsics.params, rtol=1e-8)
 
 
 def test_bad_observation_sets_are_input_errors():
