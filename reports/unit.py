@@ -97,16 +97,18 @@ def cause_lines(rec: RunRecord) -> list[str]:
         first = (f"Cause: measurement {m.name} = {fmt(m.value)} {m.units} outside its limit "
                  f"{limits_text(m.low, m.high, m.units)} in step {step_name}.")
     else:
-        first = f"Cause: step {step_name} ended {step.outcome.value if step else rec.outcome.value}."
+        first = f"Cause: step {step_name} ended {step.outcome.value if step else rec.outcome.value}"
+        e = step.error if step is not None else None
+        if e is not None:
+            extra = ", ".join(x for x in (f"fault {e.fault}" if e.fault else "",
+                                          f"device {e.device}" if e.device else "") if x)
+            first += f": {e.type}" + (f" ({extra})" if extra else "") + f": {e.message}"
+        first = first.rstrip(".") + "."
     lines = [first]
     msg = (f.message if f else "") or (step.message if step else "")
-    if msg:
+    e = step.error if step is not None else None
+    if msg and not (e is not None and msg.rstrip(".") in (e.message, f"{e.type}: {e.message}")):
         lines.append(f"Step {step_name}: {msg}")
-    if step is not None and step.error is not None:
-        e = step.error
-        extra = ", ".join(x for x in (f"fault {e.fault}" if e.fault else "",
-                                      f"device {e.device}" if e.device else "") if x)
-        lines.append(f"Error: {e.type}: {e.message}" + (f" ({extra})" if extra else ""))
     return lines
 
 

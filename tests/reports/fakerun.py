@@ -9,7 +9,9 @@ RESULT.json writer. Faults are injected the way they show in the field:
 
 * ``verify_offset``: the unit's reprojection is off by 0.6 px on the held-out poses
   -> ``verify_mre_px`` FAILs in step ``verify``;
-* ``thermal``: heater T2 never settles -> step ``thermal_stability`` FAILs, nothing after it runs.
+* ``thermal``: heater T2 never settles -> step ``thermal_stability`` FAILs, nothing after it runs;
+* ``table_fault``: the table reports a following-error fault mid-sweep -> the sweep ERRORs;
+* ``abort``: the operator presses Ctrl-C during the sweep -> ABORTED.
 """
 from __future__ import annotations
 
@@ -71,6 +73,13 @@ def _steps(loaded, serial: str, seed: int, fault: str | None) -> list[Step]:
         ctx.measure("thermal.stable_time_s", 420.0, units="s", high=cfg.thermal.timeout_s)
 
     def sweep(ctx):
+        if fault == "table_fault":
+            from drivers.errors import HardwareFault
+
+            raise HardwareFault("axis X following error at pose 212", fault="following_x",
+                                device="table")
+        if fault == "abort":
+            raise KeyboardInterrupt
         noisy, _clean = simulate(0.04, seed=seed)
         hold = (noisy.pose % cfg.pose_plan.holdout_every) == 0
         rows = np.c_[noisy.pose, noisy.omega_x_deg, noisy.omega_z_deg, noisy.target_idx0 + 1,

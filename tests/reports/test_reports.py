@@ -351,3 +351,23 @@ def test_station_wrappers_return_a_problem_instead_of_raising(stored, tmp_path):
     assert err is None and written["html"][0].is_file() and written["junit"][0].is_file()
     written, err = generate.render_after_batch("NOPE", stored["db"], stored["runs_dir"], ["html"])
     assert written == {} and "NOPE" in err
+
+
+@pytest.mark.parametrize("fault, outcome, first", [
+    ("table_fault", "ERROR", "Cause: step sweep ended ERROR: HardwareFault (fault following_x, "
+                             "device table): table: axis X following error at pose 212."),
+    ("abort", "ABORTED", "Cause: step sweep ended ABORTED: KeyboardInterrupt: operator abort "
+                         "(Ctrl-C)."),
+])
+def test_error_and_abort_reports_name_the_step_and_the_error(tmp_path, fault, outcome, first):
+    from tests.reports.fakerun import write_batch
+
+    b = write_batch(tmp_path, [("SN9", fault)], batch_id="B-ERR")
+    d = b["runs_dir"] / b["run_ids"][0]
+    written = generate.render_run(d, ["html", "junit"], b["db"])
+    v = _text(written["html"][0].read_text()).verdict
+    assert v[0] == outcome and v[1] == first and len(v) == 2
+    root = ET.parse(written["junit"][0]).getroot()
+    assert root.get("errors") == "1"
+    (err,) = root.findall("testsuite/testcase/error")
+    assert err.get("type") == ("HardwareFault" if fault == "table_fault" else "KeyboardInterrupt")
