@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from host.calibration.models import TABLE2_TRUE_INTRINSICS  # noqa: E402
 from host.calibration.simulation import (TABLE2_TRUE_EXTRINSICS, Extrinsics, Observations,  # noqa: E402
                                          observe, pose_plan)
-from host.detection import DetectionConfig, ImageGeometry, detect  # noqa: E402
+from host.detection import DetectionConfig, ImageGeometry, detect, predict_targets  # noqa: E402
 from host.frames import DEFAULT_TEMPS_C, RenderSettings, render_frame, spot_patches  # noqa: E402
 from host.frames.radiometry import band_radiance  # noqa: E402
 from host.frames.render import noise_sigma_counts  # noqa: E402
@@ -52,13 +52,7 @@ TEMPS_C = DEFAULT_TEMPS_C
 
 
 def predictions(wx, wz):
-    X = ROUGH_EXT.points_in_camera(np.array([wx]), np.array([wz]))[0]
-    uv, ok = ROUGH_CAM.project(X)
-    th = np.degrees(np.arctan2(np.hypot(X[:, 0], X[:, 1]), X[:, 2]))
-    vis = ok & (th >= 30) & (th < 90) & (uv[:, 0] > -2) & (uv[:, 0] < 385) & (uv[:, 1] > -2) \
-        & (uv[:, 1] < 289)
-    uv[~vis] = np.nan
-    return uv
+    return predict_targets(ROUGH_CAM, ROUGH_EXT, wx, wz)
 
 
 def _embed(patch, col0, row0, shape):

@@ -5,7 +5,9 @@ DESCRIPTION = (
     "Locate the heater-target spots in each FRAME (16-bit grey PNG or .npy of 384x288 14-bit counts) "
     "and print one JSON object per frame: {\"frame\", \"spots\": [{u, v, sum, peak, area, target, "
     "flags}], \"rejected\": [{u, v, reason}], \"flags\", \"method\"}. Pixels: u = column, (0, 0) = centre "
-    "of the top-left pixel. Without predictions targets are assigned only with --radial-order. "
+    "of the top-left pixel. With --model RESULT.json --pose OMEGA_X_DEG OMEGA_Z_DEG the targets are "
+    "predicted from that (rough) model and matched by prediction; without, they are assigned only "
+    "with --radial-order. "
     "An unreadable or wrongly sized frame gets an error line on stderr; the others are still "
     "processed and the exit code is then 1.")
 
@@ -19,6 +21,40 @@ def add_arguments(parser):
     parser.add_argument("--radial-order", metavar="T1,T2,...",
                         help="target numbers innermost first, comma-separated (e.g. 3,1,2): "
                              "assigns targets by radial distance (the paper's step 4)")
+
+
+    parser.add_argument("--model", metavar="RESULT.json",
+                        help="rough model (intrinsics and extrinsics) to predict the targets from")
+    parser.add_argument("--pose", nargs=2, type=float, metavar=("OMEGA_X_DEG", "OMEGA_Z_DEG"),
+                        help="the table pose of the frames (with --model)")
+
+
+def _prediction(args):
+    """(predicted (K, 2), DetectionConfig) from --model/--pose, or (None, default config)."""
+    from pathlib import Path
+
+    from host.calibration.obsio import parse_result_json
+    from host.detection import DetectionConfig, ImageGeometry, predict_targets
+    from host.errors import InputError
+
+    if args.model is None:
+        if args.pose is not None:
+            raise InputError("--pose needs --model", field="--pose", value=args.pose)
+        return None, DetectionConfig()
+    if args.pose is None:
+        raise InputError("--model needs --pose OMEGA_X_DEG OMEGA_Z_DEG", field="--pose")
+    try:
+        text = Path(args.model).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError("no such file", path=args.model) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"cannot read: {exc}", path=args.model) from exc
+    model, extrinsics = parse_result_json(text, args.model)
+    if extrinsics is None:
+        raise InputError("needs an 'extrinsics' block to predict the targets", path=args.model,
+                         field="extrinsics")
+    predicted = predict_targets(model, extrinsics, args.pose[0], args.pose[1])
+    return predicted, DetectionConfig(geometry=ImageGeometry.from_model(model, uncertainty_px=3.0))
 
 
 def run(args) -> int:
@@ -38,6 +74,7 @@ def run(args) -> int:
         if not order or len(set(order)) != len(order) or min(order) < 1:
             raise InputError("must be distinct target numbers >= 1, comma-separated",
                              field="--radial-order", value=args.radial_order)
+    predicted, config = _prediction(args)
     failed = 0
     for path in args.frames:
         try:
@@ -46,6 +83,6 @@ def run(args) -> int:
             print(f"irhs detect: error: {exc}", file=sys.stderr)
             failed += 1
             continue
-        result = detect(pixels, args.method, radial_order=order)
+        result = detect(pixels, args.method, predicted, config, radial_order=order)
         print(json.dumps(result.as_dict(frame=path)), flush=True)
     return 1 if failed else 0

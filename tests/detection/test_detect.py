@@ -246,3 +246,17 @@ def test_extended_structures_are_not_spots():
     res = detect(img, "default", {1: (20.0, 30.0)}, SYNTH)
     assert sorted(res.matched()) == [1]
     assert any(r.reason == "extended" for r in res.rejected)
+
+
+def test_predict_targets_from_a_model(cam, ext):
+    from host.detection import predict_targets
+
+    f = render_frame(cam, ext, DEFAULT_TEMPS_C, 60.0, 100.0, RenderSettings.ideal())
+    P = predict_targets(cam, ext, 60.0, 100.0)
+    assert P.shape == (3, 2)
+    for t in f.truth:
+        if t.observed:
+            assert np.allclose(P[t.target - 1], t.uv)
+        else:
+            assert np.isnan(P[t.target - 1]).all()
+    assert np.isnan(predict_targets(cam, ext, 0.0, 0.0)).all()     # all in the blind centre

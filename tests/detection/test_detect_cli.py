@@ -57,3 +57,28 @@ def test_detect_paper_method_and_usage_error(tmp_path, cam, ext, capsys):
     assert all(s["target"] is None for s in d["spots"])     # no radial order, no prediction
     assert main(["detect", "--radial-order", "1,1", str(p)]) == 2
     assert "--radial-order" in capsys.readouterr().err
+
+
+def test_detect_with_a_rough_model_matches_by_prediction(tmp_path, cam, ext, capsys):
+    import json as _json
+
+    from host.calibration.obsio import _extrinsics_dict
+
+    f = render_frame(cam, ext, DEFAULT_TEMPS_C, 60.0, 100.0, seed=2)
+    p = tmp_path / "f.png"
+    write_frame(p, f.pixels)
+    rough = cam.with_params([193.0, 147.5, 1.0, 0.0, *cam.a])
+    doc = {"intrinsics": dict(zip(["u0", "v0", "k", "s", "a0", "a2", "a3", "a4"],
+                                  map(float, rough.params)), width=384, height=288),
+           "extrinsics": _extrinsics_dict(ext)}
+    model = tmp_path / "ROUGH.json"
+    model.write_text(_json.dumps(doc))
+    assert main(["detect", str(p), "--model", str(model), "--pose", "60", "100"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    got = {s["target"]: (s["u"], s["v"]) for s in d["spots"] if s["target"]}
+    want = {t.target: t.uv for t in f.truth if t.state == "visible"}
+    assert want and set(want) <= set(got)
+    for t, uv in want.items():
+        assert np.hypot(got[t][0] - uv[0], got[t][1] - uv[1]) < 0.05
+    assert main(["detect", str(p), "--model", str(model)]) == 2
+    assert "--pose" in capsys.readouterr().err
