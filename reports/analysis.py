@@ -78,6 +78,15 @@ def fit_residuals(intrinsics, extrinsics, table: dict[str, np.ndarray]) -> Resid
                      field_angle_of_pixels(intrinsics, obs.uv))
 
 
+def stored_residuals(intrinsics, table: dict[str, np.ndarray]) -> Residuals:
+    """Residuals from a stored ``residuals.csv`` {pose, target, u, v, du_px, dv_px} (model -
+    measured, as the estimator computed them)."""
+    uv = np.stack([table["u"], table["v"]], -1)
+    res = np.stack([table["du_px"], table["dv_px"]], -1)
+    return Residuals(uv, uv + res, res, table["target"].astype(int),
+                     field_angle_of_pixels(intrinsics, uv))
+
+
 def binned(x: np.ndarray, y: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(bin centres, RMS of y, count) over bins of ``width`` in x (empty bins dropped)."""
     x, y = np.asarray(x, float), np.asarray(y, float)

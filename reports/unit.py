@@ -239,9 +239,14 @@ def _plots(data: RunData, model, ex) -> list:
     out = []
     obs = data.table("observations")
     hold = data.table("holdout")
-    fit = None
-    if model is not None and ex is not None and obs is not None and len(obs.get("u", [])):
+    fit, fit_src = None, ""
+    stored_res = data.table("residuals")
+    if model is not None and stored_res is not None and len(stored_res.get("du_px", [])):
+        fit = an.stored_residuals(model, stored_res)
+        fit_src = "the estimator's residuals as stored (residuals.csv)"
+    elif model is not None and ex is not None and obs is not None and len(obs.get("u", [])):
         fit = an.fit_residuals(model, ex, obs)
+        fit_src = "recomputed: the stored control points through the stored result"
     # Fig. 11 coverage
     if obs is not None and len(obs.get("u", [])):
         uv = np.stack([obs["u"], obs["v"]], -1)
@@ -261,8 +266,8 @@ def _plots(data: RunData, model, ex) -> list:
     if fit is not None:
         per = fit.per_target()
         out.append(Figure(plots.residual_scatter(fit.res, fit.target),
-                          "Reprojection errors (model - measured) of the stored control points "
-                          "through the stored result, per target (Fig. 12). "
+                          f"Reprojection errors (model - measured), {fit_src}, per target "
+                          "(Fig. 12). "
                           + "; ".join(f"target {p['target']}: MRE {p['mre_px']:.4f} px, max "
                                       f"{p['max_px']:.3f} px" for p in per),
                           title="Reprojection errors per target"))

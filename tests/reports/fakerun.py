@@ -99,6 +99,11 @@ def _steps(loaded, serial: str, seed: int, fault: str | None) -> list[Step]:
         state["result"] = res
         text = format_result_json(res)
         ctx.run_dir.write_text("result.json", text)
+        obs = state["fit"]
+        ctx.run_dir.append_csv("residuals.csv", ["pose", "target", "u", "v", "du_px", "dv_px"],
+                               [[int(p), int(t) + 1, float(uv[0]), float(uv[1]), float(r[0]),
+                                 float(r[1])] for p, t, uv, r in zip(obs.pose, obs.target_idx0,
+                                                                     obs.uv, res.residuals_px)])
         ctx.measure("fit_mre_px", res.mre_px, lim.fit_mre_px)
         ctx.record.summary["mre_px"] = res.mre_px
         ctx.engine.store.add_coefficient_set(ctx.record.run_id, serial, text,

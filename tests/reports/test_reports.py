@@ -371,3 +371,16 @@ def test_error_and_abort_reports_name_the_step_and_the_error(tmp_path, fault, ou
     assert root.get("errors") == "1"
     (err,) = root.findall("testsuite/testcase/error")
     assert err.get("type") == ("HardwareFault" if fault == "table_fault" else "KeyboardInterrupt")
+
+
+def test_stored_residuals_equal_those_recomputed_from_observations_and_result(stored):
+    from reports import analysis
+
+    data = load_run(_run_dir(stored, 0))
+    model, ex = parse_result_json(data.text("result"))
+    a = analysis.stored_residuals(model, data.table("residuals"))
+    b = analysis.fit_residuals(model, ex, data.table("observations"))
+    assert len(a.res) == len(b.res) > 500
+    assert np.max(np.abs(a.res - b.res)) < 1e-9 and np.array_equal(a.target, b.target)
+    assert abs(analysis.mre_px(a.res) - data.result()["mre_px"]) < 1e-12
+    assert 30.0 <= a.field_deg.min() and a.field_deg.max() < 90.0
