@@ -67,6 +67,14 @@ static void add_wdbi(const uint8_t *blk, size_t len)
     nt++;
 }
 
+/* An invariant: counted as a check, a violation is counted and printed. */
+#define INV(cond, ...)                                                                            \
+    do {                                                                                          \
+        CHECK(cond, __VA_ARGS__);                                                                 \
+        if (!(cond))                                                                              \
+            bad++;                                                                                \
+    } while (0)
+
 static void random_points(uint8_t *b, size_t *n, size_t per)
 {
     size_t k = 1 + below(6), i;
@@ -206,24 +214,15 @@ int main(int argc, char **argv)
 
         n = irhs_uds_handle(&u.ctx, req, len, resp, cap);
 
-        if (n > cap) {
-            CHECK(0, "pdu %ld: response %zu > cap %zu", i, n, cap);
-            bad++;
-        }
+        INV(n <= cap, "pdu %ld: response %zu > cap %zu", i, n, cap);
         if (n == 0) {
             none++;
         } else if (resp[0] == 0x7F) {
             neg++;
-            if (n != 3 || resp[1] != req[0]) {
-                CHECK(0, "pdu %ld: malformed negative response", i);
-                bad++;
-            }
+            INV(n == 3 && resp[1] == req[0], "pdu %ld: malformed negative response", i);
         } else {
             pos++;
-            if (resp[0] != (uint8_t)(req[0] + 0x40)) {
-                CHECK(0, "pdu %ld: response SID %02x to %02x", i, resp[0], req[0]);
-                bad++;
-            }
+            INV(resp[0] == (uint8_t)(req[0] + 0x40), "pdu %ld: response SID %02x to %02x", i, resp[0], req[0]);
             if (req[0] == 0x27 && req[1] == 0x01 && n == 2 + IRHS_SEED_LEN) {
                 memcpy(last_seed, resp + 2, IRHS_SEED_LEN);
                 have_seed = 1;
@@ -237,32 +236,24 @@ int main(int argc, char **argv)
             is_old = u.ctx.active_len == shadow_len && memcmp(u.ctx.active_raw, shadow, shadow_len) == 0;
             is_new = was_prog_unlocked && staged_ok && u.ctx.active_len > 0 &&
                      memcmp(u.ctx.active_raw, pre_staged, u.ctx.active_len) == 0;
-            if (!is_old && !is_new) {
-                CHECK(0, "pdu %ld: after a power cut neither the old nor the staged block", i);
-                bad++;
-            }
+            INV(is_old || is_new, "pdu %ld: after a power cut neither the old nor the staged block", i);
             if (is_new && !is_old)
                 commits++;
         } else if (u.ctx.active_len != shadow_len || memcmp(u.ctx.active_raw, shadow, shadow_len) != 0) {
             int legit = len == 4 && req[0] == 0x31 && req[1] == 0x01 && req[2] == 0x02 && req[3] == 0x01 &&
                         n == 14 && resp[0] == 0x71 && resp[4] == 0 && was_prog_unlocked && staged_ok &&
                         memcmp(u.ctx.active_raw, pre_staged, u.ctx.active_len) == 0;
-            if (!legit) {
-                CHECK(0, "pdu %ld: active block changed without a valid unlocked commit (req %02x len %zu,"
-                      " resp %02x %02x %02x len %zu cap %zu)", i, len ? req[0] : 0, len, n ? resp[0] : 0,
-                      n > 1 ? resp[1] : 0, n > 2 ? resp[2] : 0, n, cap);
-                bad++;
-            }
+            INV(legit, "pdu %ld: active block changed without a valid unlocked commit (req %02x len %zu,"
+                " resp %02x %02x %02x len %zu cap %zu)", i, len ? req[0] : 0, len, n ? resp[0] : 0,
+                n > 1 ? resp[1] : 0, n > 2 ? resp[2] : 0, n, cap);
             commits++;
         }
         if (i % 2000 == 1999) {
             shadow_len = u.ctx.active_len;
             memcpy(shadow, u.ctx.active_raw, shadow_len);
             irhs_boot(&u.ctx);
-            if (u.ctx.active_len != shadow_len || memcmp(u.ctx.active_raw, shadow, shadow_len) != 0) {
-                CHECK(0, "pdu %ld: reboot from flash changed the active block", i);
-                bad++;
-            }
+            INV(u.ctx.active_len == shadow_len && memcmp(u.ctx.active_raw, shadow, shadow_len) == 0,
+                "pdu %ld: reboot from flash changed the active block", i);
         }
         free(req);
         free(resp);
