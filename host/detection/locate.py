@@ -175,9 +175,10 @@ def locate_default(img, config: DetectionConfig = DetectionConfig(), origin=(0, 
     the window (and hot pixels found as isolated spikes) repaired from their neighbours; the window
     re-centred until the spot is in its centre pixel; the centre = the overlap-weighted aperture
     centroid (``refine="centroid"``, :func:`_aperture_centroid`), or the window's plain centroid
-    (``"window"``), or a Gaussian fit (``"gaussian"``). Rejections:
-    truncated by the window/sensor border, non-flat ring (blind/lens edge, a neighbour), saturated,
-    hot pixel, merged, too faint; each with its reason."""
+    (``"window"``), or a Gaussian fit (``"gaussian"``). Rejections, each with its reason (see
+    :data:`host.detection.types.REJECTION_REASONS`): hot pixel, saturated, extended, merged,
+    truncated by the window/sensor border or (by ``config.geometry``) the blind/lens edge,
+    non-flat background ring, too faint."""
     f = np.asarray(img)
     if f.ndim != 2:
         raise ValueError(f"frame must be 2-D, got shape {f.shape}")
@@ -208,6 +209,10 @@ def locate_default(img, config: DetectionConfig = DetectionConfig(), origin=(0, 
         if is_spike(pr, pc):
             rejected.append(Rejection(float(pc + c0), float(pr + r0), "hot_pixel"))
             spikes.append((pr, pc))
+            continue
+        if (np.where(labels[y:y + h, x:x + w] == i, ff[y:y + h, x:x + w], 0.0)
+                >= config.saturation_counts).any():   # (a plateau would look like merged maxima)
+            rejected.append(Rejection(float(pc + c0), float(pr + r0), "saturated"))
             continue
         if max(w, h) > 2 * (2 * R + 1):        # larger than two spot windows: an edge, a sliver
             rejected.append(Rejection(float(pc + c0), float(pr + r0), "extended"))

@@ -260,3 +260,10 @@ def test_predict_targets_from_a_model(cam, ext):
         else:
             assert np.isnan(P[t.target - 1]).all()
     assert np.isnan(predict_targets(cam, ext, 0.0, 0.0)).all()     # all in the blind centre
+
+
+def test_strongly_saturated_spot_is_saturated_not_merged():
+    img = _blob((60, 60), [(30.3, 29.8, 60000)], sigma=1.2)      # a wide plateau at full scale
+    assert (img == 16383).sum() >= 9
+    res = detect(img, "default", {1: (30.0, 30.0)}, SYNTH)
+    assert res.spots == [] and [r.reason for r in res.rejected] == ["saturated"]
