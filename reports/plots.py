@@ -11,6 +11,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
+from matplotlib.ticker import NullLocator
 
 DPI = 100
 _TARGET_COLOURS = ("tab:red", "tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown")
@@ -100,7 +101,8 @@ def cost_history(step1, step3) -> bytes:
                     fontsize=7, ha="center", va="top", rotation=90, color="grey")
     ax.set_xlabel("iteration")
     ax.set_ylabel("cost J")
-    ax.grid(True, which="both", alpha=0.3)
+    ax.yaxis.set_minor_locator(NullLocator())   # minor log ticks over many decades are slow
+    ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7)
     return _png(fig)
 
@@ -146,6 +148,22 @@ def thermal(series: list[tuple[str, np.ndarray, np.ndarray, np.ndarray | None]],
     axes[-1, 0].set_xlabel("time since heaters on (s)"
                            + (f"; dashed: stable after {float(stable_after_s):.0f} s"
                               if stable_after_s is not None else ""))
+    return _png(fig)
+
+
+def drift(visit, pose_index, target, drift_px, limit=None) -> bytes:
+    """Target drift at the re-visited reference pose: spot shift per visit, per target."""
+    fig, ax = _new(7.0, 2.6)
+    ax = ax[0, 0]
+    for t in np.unique(target):
+        m = target == t
+        ax.plot(pose_index[m], drift_px[m], "o-", ms=3, color=_colour(t), label=f"target {int(t)}")
+    if limit is not None:
+        ax.axhline(limit, color="tab:red", ls="--", lw=1, label=f"limit {limit:g} px")
+    ax.set_xlabel("poses done at the re-visit")
+    ax.set_ylabel("drift (px)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
     return _png(fig)
 
 

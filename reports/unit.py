@@ -313,6 +313,17 @@ def _plots(data: RunData, model, ex) -> list:
                           title="Thermal stabilisation"))
     else:
         out.append(NotRecorded("Thermal stabilisation", _missing(data, "thermal")))
+    # reference-pose drift
+    ref = data.table("reference")
+    if ref is not None and len(ref.get("drift_px", [])):
+        m = rec.measurement("target_drift_px")
+        out.append(Figure(plots.drift(ref["visit"], ref["pose_index"], ref["target"].astype(int),
+                                      ref["drift_px"], m.high if m else None),
+                          f"Spot shift at the reference pose over {len(np.unique(ref['visit']))} "
+                          "re-visits during the sweep (target drift).",
+                          title="Target drift at the reference pose"))
+    else:
+        out.append(NotRecorded("Target drift at the reference pose", _missing(data, "reference")))
     # verification
     ver = data.table("verification")
     if ver is not None and len(ver.get("err_px", [])):

@@ -87,6 +87,13 @@ def _steps(loaded, serial: str, seed: int, fault: str | None) -> list[Step]:
         ctx.run_dir.append_obs("observations.csv", [tuple(r) for r in rows[~hold]])
         ctx.run_dir.append_obs("holdout.csv", [tuple(r) for r in rows[hold]])
         state["fit"], state["holdout"] = noisy.subset(~hold), noisy.subset(hold)
+        ref = noisy.subset(noisy.pose == noisy.pose[0])
+        visits = [[v, 60 * (v + 1), int(t) + 1, float(u), float(w), abs(float(d))]
+                  for v, d0 in enumerate(rng.normal(0, 0.01, 5))
+                  for t, (u, w), d in zip(ref.target_idx0, ref.uv, d0 + rng.normal(0, 0.003, len(ref)))]
+        ctx.run_dir.append_csv("reference.csv", ["visit", "pose_index", "target", "u", "v", "drift_px"],
+                               visits)
+        ctx.measure("target_drift_px", max(r[5] for r in visits), lim.target_drift_px)
         n_poses = len(np.unique(noisy.pose))
         ctx.step.data.update(n_poses=684, n_fit=int((~hold).sum()), n_holdout=int(hold.sum()),
                              full_frames=2, windowed=682)

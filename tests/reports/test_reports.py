@@ -102,8 +102,8 @@ def test_passing_unit_html_has_verdict_header_tables_and_every_plot(stored, rend
     assert "(u0, v0)" in text and "(a0, a2, a3, a4)" in text and "B_X_D2" in text
     assert f"0x{rec.upload.block_crc32:08X}" in text and "equal byte for byte" in text
     assert "block.bin sha256 matches the upload record" in text
-    # six figures, inlined as PNG
-    assert html.count("data:image/png;base64,") == 6
+    # seven figures, inlined as PNG
+    assert html.count("data:image/png;base64,") == 7
     assert "not recorded" not in text
 
 
@@ -141,7 +141,7 @@ def test_pdf_parses_has_drawing_operators_and_the_cause(stored, rendered):
     first = pages[0]
     assert b" Tj" in first and b" re f" in first          # text and filled rectangles (banner)
     assert b"(FAIL) Tj" in first and b"verify_mre_px" in first
-    assert sum(p.count(b" Do") for p in pages) == 6       # the six figures are drawn
+    assert sum(p.count(b" Do") for p in pages) == 7       # the seven figures are drawn
 
 
 def test_pdf_page_renders_to_a_non_blank_png(stored, rendered, tmp_path):
