@@ -267,3 +267,14 @@ def test_strongly_saturated_spot_is_saturated_not_merged():
     assert (img == 16383).sum() >= 9
     res = detect(img, "default", {1: (30.0, 30.0)}, SYNTH)
     assert res.spots == [] and [r.reason for r in res.rejected] == ["saturated"]
+
+
+def test_truncated_by_lens_edge(cam, ext):
+    # a lens whose image ends at 49.8 deg: D3 (at 49.8 deg at this pose) is cut in half
+    s = RenderSettings(lens_field_max_deg=49.8)
+    f = render_frame(cam, ext, DEFAULT_TEMPS_C, *POSE, s, seed=0)
+    assert f.truth[2].state == "truncated_lens" and 0.2 < f.truth[2].visible_fraction < 0.8
+    cfg = DetectionConfig(geometry=ImageGeometry.from_model(cam, lens_field_max_deg=49.8))
+    res = detect(f.pixels, "default", _pred(f), cfg)
+    assert 3 not in res.matched()
+    assert any(r.reason == "truncated_lens" for r in res.rejected)
