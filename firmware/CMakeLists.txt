@@ -60,12 +60,17 @@ if(IRHS_BUILD_TESTS)
 
   irhs_test(test_powercut irhsfw_static)
   add_test(NAME powercut_exhaustive COMMAND test_powercut ${GOLDEN})
+  # the printed count must say 0 bad outcomes, and the summary 0 failed checks
+  set_tests_properties(powercut_exhaustive PROPERTIES
+    PASS_REGULAR_EXPRESSION "bad outcomes 0\n.*test_powercut: [0-9]+ checks, 0 failed")
 
   irhs_test(test_uds irhsfw_static)
   add_test(NAME uds COMMAND test_uds ${GOLDEN})
 
   irhs_test(test_fuzz irhsfw_static)
   add_test(NAME fuzz_100k COMMAND test_fuzz ${GOLDEN} 100000)
+  set_tests_properties(fuzz_100k PROPERTIES
+    PASS_REGULAR_EXPRESSION "; 0 invariant violations\n.*test_fuzz: [0-9]+ checks, 0 failed")
 endif()
 
 # Host benchmark of the camera model (bench/bench_firmware.py runs it from the release tree).
