@@ -104,3 +104,21 @@ class RenderSettings:
 
     def as_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict, path: str | None = None, prefix: str = "frames") -> "RenderSettings":
+        """Settings from a config mapping (e.g. a station YAML section); unknown keys and invalid
+        values raise :class:`host.errors.ConfigError` naming the file and the key path."""
+        from host.errors import ConfigError
+
+        if not isinstance(d, dict):
+            raise ConfigError("must be a mapping", path=path, field=prefix)
+        known = {f.name for f in fields(cls)}
+        for k in d:
+            if k not in known:
+                raise ConfigError("unknown setting", path=path, field=f"{prefix}.{k}")
+        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
+        try:
+            return cls(**kw)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(str(exc), path=path, field=prefix) from exc

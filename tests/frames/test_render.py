@@ -184,3 +184,15 @@ def test_windows_only_render_is_the_same_physics(cam, ext):
         assert a.max() > 3000 and abs(int(a.max()) - int(b.max())) < 20
     with pytest.raises(ValueError, match="at least one window"):
         render_frame(cam, ext, DEFAULT_TEMPS_C, *POSE, windows_only=True)
+
+
+def test_settings_from_a_config_mapping():
+    from host.errors import ConfigError
+
+    s = RenderSettings.from_dict({"netd_k": 0.08, "ambient_gradient_k": [0, 0, 1]}, "sim.yaml")
+    assert s.netd_k == 0.08 and s.ambient_gradient_k == (0, 0, 1)
+    hash(s)                                             # still hashable (render caches by it)
+    with pytest.raises(ConfigError, match="sim.yaml.*frames.netd"):
+        RenderSettings.from_dict({"netd": 0.1}, "sim.yaml")
+    with pytest.raises(ConfigError, match="emissivity"):
+        RenderSettings.from_dict({"emissivity": 2.0}, "sim.yaml")
