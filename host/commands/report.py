@@ -21,32 +21,34 @@ def add_arguments(parser):
     parser.add_argument("--config", default="station_config/sim.yaml", metavar="YAML",
                         help="station config naming runs_dir and the database "
                              "(default station_config/sim.yaml)")
-    parser.add_argument("--db", metavar="SQLITE", help="results database (default: the config's "
-                                                       "station.database)")
-    parser.add_argument("--runs-dir", metavar="DIR", help="run directories (default: the config's "
-                                                          "station.runs_dir)")
+    parser.add_argument("--db", metavar="SQLITE",
+                        help="results database (default: DIR/station.sqlite with --runs-dir DIR, "
+                             "as `irhs run` does, else the config's station.database)")
+    parser.add_argument("--runs-dir", metavar="DIR",
+                        help="run directories (default: the config's station.runs_dir)")
     parser.add_argument("--control-limits", metavar="FILE",
                         help="batch control-chart limits, YAML {quantity: {centre, lcl, ucl}}")
     parser.add_argument("--out", metavar="DIR", help="write here instead of the run/batch directory")
 
 
 def _locations(args):
+    """(database, runs_dir) as `irhs run` uses them: --runs-dir DIR puts the database in DIR too."""
     from pathlib import Path
 
     from host.errors import InputError
 
-    if args.db and args.runs_dir:
-        return Path(args.db), Path(args.runs_dir)
+    if args.runs_dir:
+        runs_dir = Path(args.runs_dir)
+        return Path(args.db) if args.db else runs_dir / "station.sqlite", runs_dir
     from host.station.config import load_config
 
     try:
         st = load_config(args.config, check_drivers=False).config.station
     except InputError:
-        if args.db or args.runs_dir:  # one given: the other defaults next to it
-            db = Path(args.db) if args.db else Path(args.runs_dir) / "station.sqlite"
-            return db, Path(args.runs_dir) if args.runs_dir else db.parent
+        if args.db:  # no usable config: the run directories next to the database
+            return Path(args.db), Path(args.db).parent
         raise
-    return Path(args.db or st.database), Path(args.runs_dir or st.runs_dir)
+    return Path(args.db or st.database), Path(st.runs_dir)
 
 
 def run(args) -> int:

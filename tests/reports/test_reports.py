@@ -384,3 +384,13 @@ def test_stored_residuals_equal_those_recomputed_from_observations_and_result(st
     assert np.max(np.abs(a.res - b.res)) < 1e-9 and np.array_equal(a.target, b.target)
     assert abs(analysis.mre_px(a.res) - data.result()["mre_px"]) < 1e-12
     assert 30.0 <= a.field_deg.min() and a.field_deg.max() < 90.0
+
+
+def test_runs_dir_alone_finds_the_database_inside_it_as_irhs_run_does(tmp_path, stored, capsys):
+    runs = tmp_path / "runs"
+    shutil.copytree(stored["runs_dir"], runs, ignore=shutil.ignore_patterns("batches"))
+    shutil.copy(stored["db"], runs / "station.sqlite")
+    assert irhs(["report", "--runs-dir", str(runs), "--batch", stored["batch_id"],
+                 "--format", "csv"]) == 0
+    out = capsys.readouterr().out.split()
+    assert out == [str(runs / "batches" / stored["batch_id"] / "measurements.csv")]
