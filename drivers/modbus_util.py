@@ -63,7 +63,7 @@ class Rd60xxMap:
     P_OUT_ADDR0 = 13
     V_IN_ADDR0 = 14
     PROTECT_ADDR0 = 16        # 0 none, 1 OVP, 2 OCP; write 0 to clear a latched trip
-    CVCC_ADDR0 = 17           # 0 CV, 1 CC
+    CV_CC_ADDR0 = 17           # 0 CV, 1 CC
     OUTPUT_ADDR0 = 18         # 0 off, 1 on
     OVP_ADDR0 = 82
     OCP_ADDR0 = 83

@@ -225,7 +225,7 @@ class Rd60xxServer(_ModbusSimServer):
         regs[m.P_OUT_ADDR0] = min(round(v * i / m.P_SCALE), 0xFFFF)
         regs[m.V_IN_ADDR0] = 3600
         regs[m.PROTECT_ADDR0] = {None: 0, "ovp": 1, "ocp": 2}[c.trip]
-        regs[m.CVCC_ADDR0] = 1 if (c.output_on and c.voltage_set_v / self.world.heaters.plates[ch].cfg.resistance_ohm > c.current_set_a) else 0
+        regs[m.CV_CC_ADDR0] = 1 if (c.output_on and c.voltage_set_v / self.world.heaters.plates[ch].cfg.resistance_ohm > c.current_set_a) else 0
         regs[m.OUTPUT_ADDR0] = 1 if (c.output_on and not c.trip) else 0
         regs[m.OVP_ADDR0] = round(c.ovp_v / m.V_SCALE)
         regs[m.OCP_ADDR0] = round(c.ocp_a / m.I_SCALE)
