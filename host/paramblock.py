@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import struct
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -83,6 +83,7 @@ class ParameterBlock:
     crc32: int
     reserved: int = 0
     model_type: int = MODEL_SCARAMUZZA
+    raw: bytes = field(default=b"", repr=False)      # the block's bytes, as decoded
 
 
 def block_length(order: int) -> int:
@@ -157,13 +158,11 @@ def decode(data: bytes) -> ParameterBlock:
     t, station, run, mre, sw = _META.unpack_from(data, m)
     model = ScaramuzzaModel(u0, v0, k, s, tuple(a), width, height)
     meta = CalibrationMeta(t, _text(station), _text(run), mre, _text(sw))
-    block = ParameterBlock(_text(serial), model, meta, crc, reserved, model_type)
-    object.__setattr__(block, "_raw", data)
-    return block
+    return ParameterBlock(_text(serial), model, meta, crc, reserved, model_type, data)
 
 
 def _raw_field(block: ParameterBlock, offset: int, size: int) -> bytes:
-    return block._raw[offset:offset + size]  # type: ignore[attr-defined]
+    return block.raw[offset:offset + size]
 
 
 def _string_ok(raw: bytes, nonempty: bool) -> bool:

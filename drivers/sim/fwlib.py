@@ -33,7 +33,9 @@ class FirmwareLibraryMissing(DriverConfigError):
     """The firmware shared library has not been built."""
 
 
-class Window(C.Structure):
+class _CWindow(C.Structure):
+    """irhs_window_t."""
+
     _fields_ = [("col0", C.c_uint16), ("row0", C.c_uint16), ("width", C.c_uint16), ("height", C.c_uint16)]
 
 
@@ -43,17 +45,21 @@ _ERASE = C.CFUNCTYPE(C.c_int, C.c_void_p, C.c_uint32)
 _SYNC = C.CFUNCTYPE(C.c_int, C.c_void_p)
 _RANDOM = C.CFUNCTYPE(C.c_int, C.c_void_p, C.POINTER(C.c_uint8), C.c_uint32)
 _CLOCK = C.CFUNCTYPE(C.c_uint32, C.c_void_p)
-_CAPTURE = C.CFUNCTYPE(C.c_int, C.c_void_p, C.c_uint32, C.POINTER(Window), C.c_uint32, C.POINTER(C.c_uint32))
+_CAPTURE = C.CFUNCTYPE(C.c_int, C.c_void_p, C.c_uint32, C.POINTER(_CWindow), C.c_uint32, C.POINTER(C.c_uint32))
 _FRAME_READ = C.CFUNCTYPE(C.c_int, C.c_void_p, C.c_uint32, C.POINTER(C.c_uint8), C.c_uint32)
 
 
-class Config(C.Structure):
+class _Config(C.Structure):
+    """irhs_config_t."""
+
     _fields_ = [("serial", C.c_char * SERIAL_LEN), ("secret", C.c_uint8 * SECRET_LEN),
                 ("width_px", C.c_uint16), ("height_px", C.c_uint16), ("sector_size", C.c_uint32),
                 ("rng_seed", C.c_uint32)]
 
 
-class Ops(C.Structure):
+class _Ops(C.Structure):
+    """irhs_ops_t."""
+
     _fields_ = [("flash_ctx", C.c_void_p), ("flash_read", C.c_void_p), ("flash_prog", C.c_void_p),
                 ("flash_erase", C.c_void_p), ("flash_sync", C.c_void_p), ("user", C.c_void_p),
                 ("random", _RANDOM), ("clock_ms", _CLOCK), ("frame_capture", _CAPTURE),
@@ -80,7 +86,7 @@ def load_library(path: str | Path | None = None) -> C.CDLL:
         sig = {
             "irhs_ctx_size": (C.c_size_t, []),
             "irhs_ramflash_struct_size": (C.c_size_t, []),
-            "irhs_init": (C.c_int, [C.c_void_p, C.POINTER(Config), C.POINTER(Ops)]),
+            "irhs_init": (C.c_int, [C.c_void_p, C.POINTER(_Config), C.POINTER(_Ops)]),
             "irhs_boot": (None, [C.c_void_p]),
             "irhs_uds_handle": (C.c_size_t, [C.c_void_p, C.c_char_p, C.c_size_t, C.c_void_p, C.c_size_t]),
             "irhs_can_heartbeat": (None, [C.c_void_p, C.c_void_p]),
@@ -93,7 +99,7 @@ def load_library(path: str | Path | None = None) -> C.CDLL:
             "irhs_ramflash_power_on": (None, [C.c_void_p]),
             "irhs_ramflash_save": (C.c_uint32, [C.c_void_p, C.c_void_p, C.c_uint32]),
             "irhs_ramflash_load": (C.c_int, [C.c_void_p, C.c_char_p, C.c_uint32]),
-            "irhs_ops_use_ramflash": (None, [C.POINTER(Ops), C.c_void_p]),
+            "irhs_ops_use_ramflash": (None, [C.POINTER(_Ops), C.c_void_p]),
             "irhs_block_validate": (C.c_int, [C.c_char_p, C.c_size_t, C.c_char_p, C.c_uint16, C.c_uint16,
                                               C.c_void_p]),
             "irhs_crc32": (C.c_uint32, [C.c_uint32, C.c_char_p, C.c_size_t]),
@@ -149,13 +155,13 @@ class FirmwareUnit:
         self.flash_size = 2 * sector_size
         if flash_image is not None:
             self._load_flash(flash_image)
-        self._cfg = Config(_serial_field(serial), (C.c_uint8 * SECRET_LEN)(*secret), self.width,
+        self._cfg = _Config(_serial_field(serial), (C.c_uint8 * SECRET_LEN)(*secret), self.width,
                            self.height, sector_size, rng_seed & 0xFFFFFFFF)
         self._cbs = (_RANDOM(self._cb_random) if random_bytes else _RANDOM(),
                      _CLOCK(self._cb_clock) if clock_ms else _CLOCK(),
                      _CAPTURE(self._cb_capture) if frame_source else _CAPTURE(),
                      _FRAME_READ(self._cb_read) if frame_source else _FRAME_READ())
-        self._ops = Ops()
+        self._ops = _Ops()
         lib.irhs_ops_use_ramflash(C.byref(self._ops), self._flash)
         self._ops.random, self._ops.clock_ms, self._ops.frame_capture, self._ops.frame_read = self._cbs
         if lib.irhs_init(self._ctx, C.byref(self._cfg), C.byref(self._ops)) != 0:
