@@ -31,11 +31,9 @@ def add_arguments(parser):
 
 def _prediction(args):
     """(predicted (K, 2), DetectionConfig) from --model/--pose, or (None, default config)."""
-    from pathlib import Path
-
-    from host.calibration.obsio import parse_result_json
     from host.detection import DetectionConfig, ImageGeometry, predict_targets
     from host.errors import InputError
+    from host.frames.io import read_model_with_geometry
 
     if args.model is None:
         if args.pose is not None:
@@ -43,16 +41,7 @@ def _prediction(args):
         return None, DetectionConfig()
     if args.pose is None:
         raise InputError("--model needs --pose OMEGA_X_DEG OMEGA_Z_DEG", field="--pose")
-    try:
-        text = Path(args.model).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError("no such file", path=args.model) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read: {exc}", path=args.model) from exc
-    model, extrinsics = parse_result_json(text, args.model)
-    if extrinsics is None:
-        raise InputError("needs an 'extrinsics' block to predict the targets", path=args.model,
-                         field="extrinsics")
+    model, extrinsics = read_model_with_geometry(args.model, "predict the targets")
     predicted = predict_targets(model, extrinsics, args.pose[0], args.pose[1])
     return predicted, DetectionConfig(geometry=ImageGeometry.from_model(model, uncertainty_px=3.0))
 

@@ -28,23 +28,13 @@ def add_arguments(parser):
 def run(args) -> int:
     from pathlib import Path
 
-    from host.calibration.obsio import parse_result_json
     from host.errors import InputError
     from host.frames import DEFAULT_TEMPS_C, RenderSettings, render_frame
-    from host.frames.io import FRAME_SUFFIXES, write_frame, write_truth_json
+    from host.frames.io import FRAME_SUFFIXES, read_model_with_geometry, write_frame, write_truth_json
 
     if Path(args.out).suffix.lower() not in FRAME_SUFFIXES:
         raise InputError(f"output must end in one of {FRAME_SUFFIXES}", field="--out", value=args.out)
-    try:
-        text = Path(args.model).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError("no such file", path=args.model) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read: {exc}", path=args.model) from exc
-    model, extrinsics = parse_result_json(text, args.model)
-    if extrinsics is None:
-        raise InputError("needs an 'extrinsics' block (mount and target positions) to place the "
-                         "targets", path=args.model, field="extrinsics")
+    model, extrinsics = read_model_with_geometry(args.model, "place the targets")
     K = len(extrinsics.targets)
     if args.temps:
         temps = tuple(args.temps)
