@@ -201,6 +201,10 @@ class ModbusLink:
     def read_holding(self, addr0: int, count: int, unit_id: int, what: str) -> list[int]:
         rsp = self._call(f"{what} (read {count} holding registers at addr0 {addr0}, unit {unit_id})",
                          "read_holding_registers", addr0, count=count, device_id=unit_id)
+        if getattr(rsp, "function_code", 3) != 3:
+            self.close()
+            raise CommsError(f"{what}: unexpected reply, function code 0x{rsp.function_code:02X} "
+                             f"to a read (0x03)", device=self.device)
         regs = list(getattr(rsp, "registers", []) or [])
         if len(regs) != count:
             self.close()

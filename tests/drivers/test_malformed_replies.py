@@ -1,0 +1,158 @@
+"""Server twins that answer garbage or short frames on purpose (pymodbus'
+test_client_faulty_response idea): each driver must raise a typed CommsError/DriverTimeout that
+names the device and the request, never an IndexError or a wrong value."""
+from __future__ import annotations
+
+import socket
+import struct
+import threading
+
+import pytest
+
+from drivers import registry
+from drivers.errors import CommsError, ProtocolError
+
+
+class Twin:
+    """A one-connection-at-a-time TCP server on 127.0.0.1:0; ``answer(data) -> bytes | None``."""
+
+    def __init__(self, answer, line: bool):
+        self.answer, self.line = answer, line
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self._stop = False
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        self.sock.settimeout(0.2)
+        while not self._stop:
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:
+                continue
+            with conn:
+                conn.settimeout(0.2)
+                buf = b""
+                while not self._stop:
+                    try:
+                        chunk = conn.recv(4096)
+                    except socket.timeout:
+                        continue
+                    except OSError:
+                        break
+                    if not chunk:
+                        break
+                    buf += chunk
+                    while buf:
+                        if self.line:
+                            if b"\n" not in buf:
+                                break
+                            req, buf = buf.split(b"\n", 1)
+                        else:
+                            req, buf = buf, b""
+                        reply = self.answer(req.strip() if self.line else req)
+                        if reply:
+                            conn.sendall(reply)
+
+    def close(self):
+        self._stop = True
+        self.thread.join(2)
+        self.sock.close()
+
+
+@pytest.fixture
+def twin():
+    made = []
+
+    def make(answer, line=False):
+        made.append(Twin(answer, line))
+        return made[-1]
+    yield make
+    for t in made:
+        t.close()
+
+
+def _mbap(req: bytes, pdu: bytes, length_override=None) -> bytes:
+    tid, unit = req[:2], req[6:7]
+    return tid + b"\x00\x00" + struct.pack(">H", length_override or len(pdu) + 1) + unit + pdu
+
+
+def _model_ok(req, then):
+    """Answer the open()-time model read correctly, everything else with ``then``."""
+    fc, addr, count = req[7], *struct.unpack(">HH", req[8:12])
+    if fc == 3 and addr == 3 and count == 1:
+        return _mbap(req, b"\x03\x02" + struct.pack(">H", 0x5254))
+    return then(req)
+
+
+@pytest.mark.parametrize("name, bad", [
+    ("byte count larger than the data", lambda r: _mbap(r, b"\x03\x10" + b"\x00" * 4)),
+    ("too few registers", lambda r: _mbap(r, b"\x03\x04" + b"\x00" * 4)),
+    ("wrong function code", lambda r: _mbap(r, b"\x2b\x02\x00\x00")),
+    ("frame cut in the header", lambda r: _mbap(r, b"\x03\x10" + b"\x00" * 16)[:5]),
+])
+def test_modbus_tcp_table_malformed(twin, name, bad):
+    t = twin(lambda req: _model_ok(req, bad))
+    with registry.create("table", "modbus_tcp", {"host": "127.0.0.1", "port": t.port, "timeout_s": 0.3}) as tb:
+        with pytest.raises(CommsError) as err:
+            tb.status()
+    assert "table" in str(err.value) and "read status" in str(err.value)
+
+
+def test_modbus_tcp_wrong_model_is_refused(twin):
+    t = twin(lambda req: _mbap(req, b"\x03\x02\x12\x34"))
+    drv = registry.create("table", "modbus_tcp", {"host": "127.0.0.1", "port": t.port, "timeout_s": 0.3})
+    with pytest.raises(ProtocolError, match="0x1234"):
+        drv.open()
+
+
+def test_rtu_bad_crc_is_timeout_not_a_value(twin):
+    from pymodbus.framer import FramerRTU
+
+    def bad_crc(req):
+        unit = req[0]
+        frame = bytes([unit, 3, 2, 0x52, 0x54])
+        crc = FramerRTU.compute_CRC(frame)
+        return frame + struct.pack(">H", crc ^ 0xFFFF)
+
+    t = twin(bad_crc)
+    drv = registry.create("table", "modbus_rtu", {"port": f"socket://127.0.0.1:{t.port}", "timeout_s": 0.3})
+    with pytest.raises(CommsError, match="no reply|garbled"):
+        drv.open()
+
+
+@pytest.mark.parametrize("reply", [b"STAT 00ZZ 00 00\r\n", b"POS 12\r\n", b"\xff\xfe\r\n", b"STAT 0033"])
+def test_ascii_table_malformed(twin, reply):
+    def answer(line):
+        if line == b"*IDN?":
+            return b"X,RT2-ASCII,1,1\r\n"
+        if line == b"STAT?" and reply.startswith(b"POS"):
+            return b"STAT 0033 00 00\r\n"
+        return reply
+    t = twin(answer, line=True)
+    with registry.create("table", "ascii", {"port": f"socket://127.0.0.1:{t.port}", "timeout_s": 0.3}) as tb:
+        with pytest.raises(CommsError) as err:
+            tb.status()
+    assert "table" in str(err.value)
+
+
+@pytest.mark.parametrize("query, reply", [("SYST:ERR?", b"whatever\n"), ("MEAS:VOLT?", b"12,5 V\n"),
+                                          ("APPL?", b"12.0\n"), ("OUTP?", b"maybe\n")])
+def test_scpi_supply_malformed(twin, query, reply):
+    good = {"SYST:ERR?": b'0,"No error"\n', "APPL?": b"12.000,1.000\n", "VOLT:PROT?": b"13.0\n",
+            "CURR:PROT?": b"1.5\n", "VOLT:PROT:TRIP?": b"0\n", "CURR:PROT:TRIP?": b"0\n",
+            "OUTP?": b"1\n", "MEAS:VOLT?": b"12.0\n", "MEAS:CURR?": b"1.0\n", "*IDN?": b"A,B,C,D\n"}
+
+    def answer(line):
+        head = line.decode().split(" ")[0]
+        if not head.endswith("?"):
+            return None
+        return reply if head == query else good[head]
+
+    t = twin(answer, line=True)
+    with registry.create("heater", "scpi", {"host": "127.0.0.1", "port": t.port, "timeout_s": 0.3}) as s:
+        with pytest.raises(CommsError, match="malformed") as err:
+            s.set_protection(1, 13.0, 1.5)
+            s.read(1)
+    assert "supply" in str(err.value)
