@@ -16,6 +16,9 @@ def add_arguments(parser):
                         metavar=("OMEGA_X_DEG", "OMEGA_Z_DEG"), help="table angles, degrees (Eq. 4)")
     parser.add_argument("--out", required=True, metavar="F.png", help="output frame (.png or .npy)")
     parser.add_argument("--truth", metavar="TRUTH.json", help="also write the truth of each target")
+    parser.add_argument("--preview", metavar="PREVIEW.png",
+                        help="also write an 8-bit contrast-stretched PNG for the eye (the 16-bit "
+                             "frame holds raw 14-bit counts and looks dark in most viewers)")
     parser.add_argument("--temps", nargs="+", type=float, metavar="TEMP_C",
                         help="heater temperatures in C, one per target (default 400 350 300)")
     parser.add_argument("--seed", type=int, default=0, help="temporal-noise seed (default 0)")
@@ -30,7 +33,8 @@ def run(args) -> int:
 
     from host.errors import InputError
     from host.frames import DEFAULT_TEMPS_C, RenderSettings, render_frame
-    from host.frames.io import FRAME_SUFFIXES, read_model_with_geometry, write_frame, write_truth_json
+    from host.frames.io import (FRAME_SUFFIXES, read_model_with_geometry, write_frame,
+                                 write_preview_png, write_truth_json)
 
     if Path(args.out).suffix.lower() not in FRAME_SUFFIXES:
         raise InputError(f"output must end in one of {FRAME_SUFFIXES}", field="--out", value=args.out)
@@ -52,4 +56,6 @@ def run(args) -> int:
     write_frame(args.out, frame.pixels)
     if args.truth:
         write_truth_json(args.truth, frame)
+    if args.preview:
+        write_preview_png(args.preview, frame.pixels)
     return 0

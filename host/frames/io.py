@@ -45,6 +45,21 @@ def write_frame(path, pixels: np.ndarray) -> None:
         raise InputError(f"cannot write: {exc}", path=str(p)) from exc
 
 
+def write_preview_png(path, pixels: np.ndarray) -> None:
+    """An 8-bit, contrast-stretched PNG of a frame for the eye (1st to 99.95th percentile of the
+    counts mapped to 0..255): raw 14-bit counts in a 16-bit PNG look black in most viewers."""
+    pix = np.asarray(pixels, np.float64)
+    lo, hi = np.percentile(pix, [1.0, 99.95])
+    img = np.clip((pix - lo) / max(hi - lo, 1.0) * 255.0, 0, 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise InputError("PNG encoding failed", path=str(path))
+    try:
+        Path(path).write_bytes(buf.tobytes())
+    except OSError as exc:
+        raise InputError(f"cannot write: {exc}", path=str(path)) from exc
+
+
 def read_frame(path, shape=(SENSOR_HEIGHT, SENSOR_WIDTH), adc_bits: int = 14) -> np.ndarray:
     """Read a frame (16-bit PNG or .npy) as uint16 (rows, cols); ``shape=None`` accepts any size
     (a read-out window)."""

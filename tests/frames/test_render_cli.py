@@ -23,8 +23,12 @@ def result_json(tmp_path, cam, ext):
 def test_render_png_and_truth(tmp_path, result_json, cam, ext):
     out, truth = tmp_path / "f.png", tmp_path / "t.json"
     rc = main(["render", "--model", str(result_json), "--pose", "45", "30", "--out", str(out),
-               "--truth", str(truth), "--seed", "3"])
+               "--truth", str(truth), "--seed", "3", "--preview", str(tmp_path / "p.png")])
     assert rc == 0
+    import cv2
+
+    prev = cv2.imread(str(tmp_path / "p.png"), cv2.IMREAD_UNCHANGED)
+    assert prev.dtype == np.uint8 and prev.shape == (288, 384) and prev.max() == 255
     px = read_frame(out)
     assert px.dtype == np.uint16 and px.shape == (288, 384) and px.max() > 4000
     doc = json.loads(truth.read_text())
