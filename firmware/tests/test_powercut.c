@@ -32,6 +32,35 @@ static int active_is(const t_unit_t *u, const uint8_t *blk, size_t len)
     return u->ctx.active_slot >= 0 && u->ctx.active_len == len && memcmp(u->ctx.active_raw, blk, len) == 0;
 }
 
+/* The emulator itself: NOR semantics, bounds, cut behaviour. */
+static void test_ramflash(void)
+{
+    static irhs_ramflash_t rf;
+    uint8_t b[4] = {0xF0, 0x0F, 0xAA, 0x55}, r[4];
+    CHECK(irhs_ramflash_init(&rf, 100) != 0 && irhs_ramflash_init(&rf, 256) == 0, "sector size range");
+    CHECK(irhs_ramflash_read(&rf, 0, r, 4) == 0 && r[0] == 0xFF && r[3] == 0xFF, "starts erased");
+    irhs_ramflash_prog(&rf, 10, b, 4);
+    b[0] = 0x0F; b[1] = 0xF0; b[2] = 0xFF; b[3] = 0x00;
+    irhs_ramflash_prog(&rf, 10, b, 4);                   /* programming only clears bits */
+    irhs_ramflash_read(&rf, 10, r, 4);
+    CHECK(r[0] == 0x00 && r[1] == 0x00 && r[2] == 0xAA && r[3] == 0x00, "program = AND");
+    CHECK(irhs_ramflash_prog(&rf, 510, b, 4) != 0 && irhs_ramflash_read(&rf, 509, r, 4) != 0 &&
+          irhs_ramflash_erase(&rf, 512) != 0, "out-of-range ops refused");
+    irhs_ramflash_prog(&rf, 300, b, 4);
+    irhs_ramflash_erase(&rf, 10);                        /* erases sector 0 only */
+    irhs_ramflash_read(&rf, 10, r, 4);
+    CHECK(r[0] == 0xFF && r[3] == 0xFF, "erase -> 0xFF");
+    irhs_ramflash_read(&rf, 300, r, 4);
+    CHECK(r[0] == 0x0F && r[3] == 0x00, "the other sector is untouched");
+    irhs_ramflash_cut_after(&rf, 2, 3, 1);
+    b[0] = b[1] = b[2] = b[3] = 0x00;
+    CHECK(irhs_ramflash_prog(&rf, 20, b, 4) != 0, "cut during a program");
+    CHECK(irhs_ramflash_read(&rf, 20, r, 4) != 0 && irhs_ramflash_sync(&rf) != 0, "no power: ops fail");
+    irhs_ramflash_power_on(&rf);
+    irhs_ramflash_read(&rf, 20, r, 4);
+    CHECK(r[0] == 0x00 && r[1] == 0x00 && r[2] == 0xFF && r[3] == 0xFF, "2 bytes done, clean cut at the 3rd");
+}
+
 int main(int argc, char **argv)
 {
     g_case_t *cases;
@@ -46,6 +75,7 @@ int main(int argc, char **argv)
         return 2;
     }
     golden_load(argv[1], &cases);
+    test_ramflash();
     l_old1 = make_block(&cases[0], 0.0, b_old1);
     l_old2 = make_block(&cases[0], 0.25, b_old2);
     l_new = make_block(&cases[0], 0.5, b_new);
