@@ -18,7 +18,7 @@ from host.station.engine import Step
 from host.station.plan import build_plan, survey_poses, visible
 from host.station.record import sha256_file
 from sequences import common
-from sequences.common import (detect_frame, guess_model, guess_of, model_of_result,
+from sequences.common import (capture, detect_frame, guess_model, guess_of, model_of_result,
                               observations_from_rows, predicted_windows)
 
 NAME = "calibrate"
@@ -150,7 +150,7 @@ class _Sweep:
             if len(self.fit_rows) >= max(self.refit_at, MIN_ROUGH_POINTS):
                 self.refit()
 
-    def missed(self, pose, pred, res) -> bool:
+    def missed(self, pose, pred, res, gate_px: float | None = None) -> bool:
         """A target the model expects well inside the field, but neither found nor rejected
         (with a reason) near its predicted place: the window missed it -> read a full frame."""
         if pred is None:
@@ -158,7 +158,7 @@ class _Sweep:
         uv, th = self.model.predict(pose.omega_x_deg, pose.omega_z_deg)
         inside = visible(uv, th, self.W, self.H, margin_deg=-3.0, margin_px=-8.0)
         got = set(res.matched())
-        gate = 0.5 * self.cfg.detection.window_px
+        gate = gate_px if gate_px is not None else 0.5 * self.cfg.detection.window_px
         seen = [(r.u, r.v) for r in res.rejected] + [(s.u, s.v) for s in res.spots]
         for k in range(len(inside)):
             if not inside[k] or (k + 1) in got:
@@ -201,9 +201,19 @@ def step_sweep(ctx):
     while i < len(todo):
         pose = todo[i]
         status = table.wait_in_position(move_t)
-        full = pose.index in survey_idx
-        wins, pred = (None, None) if full else sw.windows_for(pose)
-        frame = sensor.capture(wins)
+        if pose.index in survey_idx:
+            # survey: wide windows around the guessed spots, a full frame if one is missed
+            frame, res, mode = _survey_capture(ctx, sw, pose)
+            sw.commit(pose, status, frame, res, mode)
+            sw.since_ref += 1
+            ctx.progress("poses", len(sw.captured) + len(sw.skipped), total,
+                         f"full={sw.full_frames} model={sw.model.source}")
+            i = next_target(i + 1)
+            if i < len(todo):
+                table.move_to(todo[i].omega_x_deg, todo[i].omega_z_deg)
+            continue
+        wins, pred = sw.windows_for(pose)
+        frame = capture(ctx, wins)
         mode = "windows" if wins else "full"
         # start the next move now; detect and store this pose while the table moves
         j = next_target(i + 1)
@@ -230,7 +240,7 @@ def step_sweep(ctx):
     for pose in retry:                           # missed windows: full frames
         table.move_to(pose.omega_x_deg, pose.omega_z_deg)
         status = table.wait_in_position(move_t)
-        frame = sensor.capture(None)
+        frame = capture(ctx, None)
         res = detect_frame(frame, cfg, predicted=_guess_pred(sw, pose), gate_px=20.0)
         sw.commit(pose, status, frame, res, "full")
         ctx.progress("poses", len(sw.captured) + len(sw.skipped), total, "retry")
@@ -248,6 +258,24 @@ def step_sweep(ctx):
     drift = max(sw.drifts) if sw.drifts else 0.0
     ctx.measure("target_drift_px", drift, ctx.cfg.limits.target_drift_px,
                 description=f"max spot shift at the reference pose over {len(sw.drifts)} visits")
+
+
+SURVEY_WINDOW_PX = 64
+
+
+def _survey_capture(ctx, sw, pose):
+    """Survey pose: windows of SURVEY_WINDOW_PX around the spots the current (rough or guessed)
+    model predicts; if a predicted target is neither found nor rejected near its prediction, the
+    full frame is read (the guess may be far off)."""
+    wins, pred = predicted_windows(sw.model, pose.omega_x_deg, pose.omega_z_deg,
+                                   SURVEY_WINDOW_PX, sw.W, sw.H)
+    if wins:
+        frame = capture(ctx, wins)
+        res = detect_frame(frame, ctx.cfg, predicted=pred, gate_px=30.0)
+        if not sw.missed(pose, pred, res, gate_px=0.5 * SURVEY_WINDOW_PX):
+            return frame, res, "windows"
+    frame = capture(ctx, None)
+    return frame, detect_frame(frame, ctx.cfg, predicted=pred, gate_px=30.0), "full"
 
 
 def _guess_pred(sw, pose):
@@ -269,7 +297,7 @@ def _reference_visit(ctx, sw, ref_pose, move=False):
     pred = np.full((len(ctx.cfg.targets), 2), np.nan)
     for k, uv in ref.items():
         pred[k - 1] = uv
-    res = detect_frame(ctx.hw.sensor.capture(wins), ctx.cfg, predicted=pred)
+    res = detect_frame(capture(ctx, wins), ctx.cfg, predicted=pred)
     got = res.matched()
     rows = []
     worst = 0.0

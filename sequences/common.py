@@ -66,6 +66,24 @@ def predicted_windows(model: RoughModel, omega_x_deg, omega_z_deg, size: int, wi
     return wins, pred
 
 
+S3_MARGIN_S = 3.0   # the unit drops to the default session 5 s (S3) after the last request
+
+
+def capture(ctx, windows=None):
+    """Capture on the unit (full frame or windows). Capturing needs a non-default session, which
+    the unit leaves on its own 5 s after the last request (S3): re-enter it when the last request
+    is older than ``S3_MARGIN_S`` on the station clock."""
+    sensor = ctx.hw.sensor
+    now = ctx.clock.now_s()
+    last = ctx.state.get("_sensor_last_t")
+    if last is None or now - last > S3_MARGIN_S or ctx.state.get("_sensor_session") != "extended":
+        sensor.enter_session("extended")
+        ctx.state["_sensor_session"] = "extended"
+    frame = sensor.capture(windows)
+    ctx.state["_sensor_last_t"] = ctx.clock.now_s()
+    return frame
+
+
 def detect_frame(frame, cfg, predicted=None, gate_px: float | None = None):
     """Run the configured detector on a captured Frame (full frame or windows)."""
     from host.detection.detect import detect, detect_windows
@@ -181,7 +199,7 @@ def thermal_stability(ctx, ref_pose, model: RoughModel):
             elif vis0[k - 1]:
                 pred[k - 1] = uv0[k - 1]
                 wins.append(Window(*window_around(*uv0[k - 1], 48, W, H)))
-        frame = sensor.capture(wins)
+        frame = capture(ctx, wins)
         res = detect_frame(frame, ctx.cfg, predicted=pred,
                            gate_px=None if len(found) == len(targets) else 30.0)
         for k, sp in res.matched().items():

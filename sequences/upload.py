@@ -90,6 +90,7 @@ def upload_block(ctx, block: bytes, *, result_run_id: str | None) -> UploadInfo:
                 sensor.enter_session("default")
             except Exception:  # noqa: BLE001 - the unit may be resetting; the next call re-checks
                 pass
+            ctx.state["_sensor_session"] = "default"
     up = UploadInfo(block_sha256=hashlib.sha256(block).hexdigest(), block_crc32=crc,
                     block_bytes=len(block), slot=state.active_slot, sequence=state.active_sequence,
                     readback_equal=True, committed=True, time=now_iso(),

@@ -8,8 +8,17 @@ station:
   database: runs/station.sqlite
   report_formats: [html, pdf, json]
 
-simulator:
-  time_scale: 0          # 0: instant virtual clock (tests, demo); 1: real time
+simulator:                # drivers/sim/config.py SimConfig
+  time_scale: 0            # 0: instant virtual clock (tests, demo); 1: real time
+  seed: 1
+  devices:
+    - {kind: table_modbus_tcp, name: table_tcp}
+    - {kind: supply_scpi, name: supply_scpi}
+    # three simulated units on the bench fixture; the station talks to the one whose serial is
+    # entered (simulated station only: a real bench has one sensor position)
+    - {kind: sensor_slcan, name: unit1, serial: IRHS-SIM-0001, seed: 1, truth_path: runs/sim_truth/IRHS-SIM-0001.json}
+    - {kind: sensor_slcan, name: unit2, serial: IRHS-SIM-0002, seed: 2, truth_path: runs/sim_truth/IRHS-SIM-0002.json}
+    - {kind: sensor_slcan, name: unit3, serial: IRHS-SIM-0003, seed: 3, truth_path: runs/sim_truth/IRHS-SIM-0003.json}
 
 hardware:
   table:
@@ -25,7 +34,8 @@ hardware:
   sensor:
     name: sensor
     driver: uds_can
-    settings: {interface: slcan, channel: "socket://127.0.0.1:0", bitrate: 1000000}
+    sim_device: unit1
+    settings: {interface: slcan, channel: "socket://127.0.0.1:0", bitrate: 1000000, key_source: demo}
 
 targets:   # 1-based targets, 1-based supply channels
   - {target: 1, supply: supply1, channel: 1, voltage_v: 24.0, current_limit_a: 2.5, ovp_v: 26.0, ocp_a: 3.0}
@@ -52,7 +62,7 @@ pose_plan:  # the paper's plan: 19 x 36 = 684 poses
   full_frame_poses: 2
 
 thermal:
-  sample_period_s: 5
+  sample_period_s: 10
   window_s: 60
   max_power_change_rel: 0.01
   max_intensity_change_rel: 0.01

@@ -73,6 +73,7 @@ class Station:
         self.store = None
         self.clock = WallClock()
         self.endpoints = None
+        self._mounted = None       # simulated station: the sim device the sensor driver talks to
 
     # ------------------------------------------------------------------------------ lifecycle
     def __enter__(self) -> "Station":
@@ -103,6 +104,7 @@ class Station:
             self.endpoints, self.control = self.sim.endpoints, self.sim.control
         if self.control is not None:
             self.clock = SimClock(self.control)
+            self._mounted = self.cfg.hardware.sensor.sim_device
         try:
             sensor = self._sensor(self.control) if callable(self._sensor) else self._sensor
             self.hw = open_hardware(self.cfg, self.endpoints, sensor=sensor)
@@ -138,6 +140,36 @@ class Station:
             elif self.control is not None:
                 self.control.close()
 
+    # ------------------------------------------------------------------------------ units
+    def sim_unit_device(self, serial: str) -> str | None:
+        """Simulated station: the simulated sensor device carrying ``serial`` (None: none)."""
+        if self.cfg.simulator is None or self.endpoints is None:
+            return None
+        for dev in self.cfg.simulator.devices:
+            if dev.kind.startswith("sensor") and dev.options().get("serial") == serial:
+                return dev.name
+        return None
+
+    def mount_unit(self, serial: str) -> None:
+        """Put the unit on the bench. Real station: the operator does (nothing to do). Simulated
+        station: connect the sensor driver to the simulated unit with that serial, if there is one
+        (else the configured one stays: a wrong-serial unit is then what the station finds)."""
+        name = self.sim_unit_device(serial)
+        dev = self.cfg.hardware.sensor
+        if self._sensor is not None or name is None or name == self._mounted:
+            return
+        from host.station.hardware import make_driver
+
+        new = make_driver("sensor", dev.model_copy(update={"sim_device": name}), self.endpoints)
+        new.open()
+        old, self.hw.sensor = self.hw.sensor, new
+        try:
+            old.close()
+        except Exception:  # noqa: BLE001 - the old connection is of no further use
+            pass
+        self._mounted = name
+        self.events.emit("info", f"simulated unit {serial} ({name}) on the bench")
+
     # ------------------------------------------------------------------------------ runs
     def run_unit(self, sequence: str, serial: str, *, operator: str, batch_id: str | None = None,
                  resume: str | None = None, state: dict | None = None) -> RunRecord:
@@ -169,6 +201,7 @@ class Station:
             rd.write_record(rec)
         self.events.attach(rd.file("events.jsonl"), rec.run_id)
         try:
+            self.mount_unit(rec.dut_id)
             eng = Engine(self.cfg, rec, rd, hw=self.hw, safety=self.safety, events=self.events,
                          store=self.store, clock=self.clock, state=dict(state or {}))
             eng.run(mod.steps())
