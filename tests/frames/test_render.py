@@ -196,3 +196,17 @@ def test_settings_from_a_config_mapping():
         RenderSettings.from_dict({"netd": 0.1}, "sim.yaml")
     with pytest.raises(ConfigError, match="emissivity"):
         RenderSettings.from_dict({"emissivity": 2.0}, "sim.yaml")
+
+
+def test_printed_and_correct_offset_forms_render_the_same_frame(cam, ext):
+    from host.calibration.geometry import R_C_P
+    from host.calibration.simulation import Extrinsics
+
+    R = R_C_P(ext.alpha_deg, ext.beta_deg, ext.phi_deg)
+    correct = Extrinsics(ext.targets, R.T @ ext.camera_xyz, ext.alpha_deg, ext.beta_deg,
+                         ext.phi_deg, "correct")                  # t = R_C_P P_X_C
+    a = render_frame(cam, ext, DEFAULT_TEMPS_C, 60.0, 100.0, seed=4)
+    b = render_frame(cam, correct, DEFAULT_TEMPS_C, 60.0, 100.0, seed=4)
+    assert np.abs(a.pixels.astype(int) - b.pixels).max() <= 1
+    for ta, tb in zip(a.truth, b.truth):
+        assert ta.state == tb.state and np.allclose(ta.uv, tb.uv, equal_nan=True)
