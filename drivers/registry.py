@@ -20,7 +20,9 @@ BACKENDS: dict[str, dict[str, tuple[str, str]]] = {
         "scpi": ("drivers.heater_scpi", "ScpiSupply"),
         "rd60xx": ("drivers.heater_rd60xx", "Rd60xxSupply"),
     },
-    "sensor": {},
+    "sensor": {
+        "uds_can": ("drivers.sensor_can", "CanSensor"),
+    },
 }
 
 

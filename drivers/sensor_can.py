@@ -1,0 +1,744 @@
+"""The horizon sensor over CAN: UDS (udsoncan) on ISO-TP (can-isotp) on a python-can bus.
+
+Registered as sensor driver ``uds_can``. Speaks the firmware's services (``firmware/PROTOCOL.md``):
+DIDs 0xF18C/0xF195 (identity), 0xFD00..0xFD04 (blocks, store and sensor status, sensor info),
+routines 0x0201 commit / 0x0202 cam2world / 0x0203 world2cam / 0x0204 capture, frame readout by
+RequestUpload / TransferData / RequestTransferExit, SecurityAccess level 1 with
+key = HMAC-SHA256(unit secret, seed). The periodic heartbeat (0x180) and store-status (0x181)
+frames are decoded with cantools from ``firmware/irhs_sensor.dbc``.
+
+The bus comes from explicit settings only (:mod:`drivers.can_bus`, no ``~/can.conf``): the same
+driver runs on socketcan, pcan, kvaser or slcan (the simulator: ``channel: socket://127.0.0.1:PORT``).
+
+Unit secrets live in a key store OUTSIDE the repository: a JSON file ``{"SERIAL": "<64 hex digits>"}``
+at ``key_store_path``, else ``$IRHS_KEY_STORE``, else ``~/.config/irhs/keys.json``. Simulated units
+use the documented demo key (``key_source: demo``); never configure that for a flight unit.
+
+Errors: a negative response -> :class:`ProtocolError` (``code`` = NRC, its name in the message); no
+answer in time -> :class:`DriverTimeout`; the adapter failing or garbling frames -> :class:`CommsError`;
+a unit that rebooted under the tester's feet (power cycle, watchdog) -> :class:`SensorReset`, which
+carries the store state read back after the reset, so a caller knows which block the unit kept.
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import hmac
+import json
+import logging
+import os
+import struct
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Sequence
+
+import numpy as np
+from pydantic import Field
+
+from drivers.can_bus import CanBusSettings, open_bus
+from drivers.errors import (CommsError, DriverConfigError, DriverStateError, DriverTimeout,
+                            HardwareFault, ProtocolError)
+from drivers.interfaces import (Frame, ParameterState, SensorIdentity, SensorUnderTest, StoreStatus,
+                                Window)
+
+log = logging.getLogger(__name__)
+
+DEMO_KEY = b"irhs-demo-secret-not-for-flight!"
+DEFAULT_KEY_STORE = "~/.config/irhs/keys.json"
+KEY_STORE_ENV = "IRHS_KEY_STORE"
+DBC_PATH = Path(__file__).resolve().parent.parent / "firmware" / "irhs_sensor.dbc"
+
+SESSIONS = {"default": 0x01, "programming": 0x02, "extended": 0x03}
+SESSION_NAMES = {v: k for k, v in SESSIONS.items()}
+
+DID_SERIAL, DID_SW_VERSION = 0xF18C, 0xF195
+DID_ACTIVE_BLOCK, DID_STAGED_BLOCK, DID_STORE_STATUS, DID_SENSOR_STATUS, DID_SENSOR_INFO = (
+    0xFD00, 0xFD01, 0xFD02, 0xFD03, 0xFD04)
+RID_COMMIT, RID_CAM2WORLD, RID_WORLD2CAM, RID_CAPTURE = 0x0201, 0x0202, 0x0203, 0x0204
+FRAME_BASE_ADDRESS = 0xF0000000
+MAX_POINTS = 128
+HEARTBEAT_ID, STORE_STATUS_ID = 0x180, 0x181
+
+#: NRC names, ISO 14229-1 (the ones the firmware sends, and the usual others)
+NRC_NAMES = {
+    0x10: "generalReject", 0x11: "serviceNotSupported", 0x12: "subFunctionNotSupported",
+    0x13: "incorrectMessageLengthOrInvalidFormat", 0x14: "responseTooLong", 0x21: "busyRepeatRequest",
+    0x22: "conditionsNotCorrect", 0x24: "requestSequenceError", 0x31: "requestOutOfRange",
+    0x33: "securityAccessDenied", 0x35: "invalidKey", 0x36: "exceededNumberOfAttempts",
+    0x37: "requiredTimeDelayNotExpired", 0x70: "uploadDownloadNotAccepted", 0x71: "transferDataSuspended",
+    0x72: "generalProgrammingFailure", 0x73: "wrongBlockSequenceCounter",
+    0x78: "requestCorrectlyReceivedResponsePending", 0x7E: "subFunctionNotSupportedInActiveSession",
+    0x7F: "serviceNotSupportedInActiveSession",
+}
+#: commit reason codes (PROTOCOL.md section 6)
+COMMIT_REASONS = {
+    0x00: "ok", 0x01: "no staged block", 0x02: "bad length", 0x03: "bad magic", 0x04: "bad format version",
+    0x05: "CRC mismatch", 0x06: "unit serial is not this unit's", 0x07: "unknown model type",
+    0x08: "poly order out of 1..8", 0x09: "image size is not the sensor's", 0x0A: "value out of range",
+    0x0B: "string field breaks the string rule", 0x0C: "model shape: field angle not increasing",
+    0x10: "flash erase failed", 0x11: "flash program failed", 0x12: "flash read-back differs",
+    0x13: "flash sync failed", 0x14: "rescan did not find the new block",
+}
+
+
+def nrc_name(code: int) -> str:
+    return NRC_NAMES.get(code, "unknown NRC")
+
+
+class SensorReset(HardwareFault):
+    """The unit rebooted during an exchange (power cycle, watchdog). ``state`` is the parameter store
+    read back after the reboot (None if that failed), ``during`` names the interrupted operation."""
+
+    def __init__(self, message: str, *, during: str, state: ParameterState | None = None,
+                 device: str | None = None):
+        self.during = during
+        self.state = state
+        super().__init__(message, fault="sensor_reset", device=device)
+
+
+# ------------------------------------------------------------------------------------------------
+# DID records
+# ------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class StoreStatusRecord:
+    """DID 0xFD02."""
+
+    store_state: int
+    active_slot: int
+    active_sequence: int
+    active_crc32: int
+    slot_a_state: int
+    slot_b_state: int
+    slot_a_sequence: int
+    slot_b_sequence: int
+    staged_length: int
+    last_commit_result: int
+    commits_since_boot: int
+
+    FORMAT = struct.Struct("<BBIIBBIIHBB")
+
+    def parameter_state(self) -> ParameterState:
+        if self.store_state != 1:
+            return ParameterState(StoreStatus.UNCALIBRATED, None, None, None)
+        return ParameterState(StoreStatus.VALID, {1: "A", 2: "B"}.get(self.active_slot),
+                              self.active_sequence, self.active_crc32)
+
+
+@dataclass(frozen=True)
+class SensorStatusRecord:
+    """DID 0xFD03."""
+
+    session: int
+    security_unlocked: bool
+    failed_attempts: int
+    flags: int
+    lockout_remaining_ms: int
+    uptime_ms: int
+    frames_captured: int
+    last_frame_id: int
+
+    FORMAT = struct.Struct("<BBBBIIII")
+
+    @property
+    def session_name(self) -> str:
+        return SESSION_NAMES.get(self.session, f"0x{self.session:02X}")
+
+
+@dataclass(frozen=True)
+class SensorInfo:
+    """DID 0xFD04."""
+
+    width: int
+    height: int
+    max_points: int
+    max_windows: int
+    max_block_length: int
+
+    FORMAT = struct.Struct("<HHHHH")
+
+
+def _codecs():
+    import udsoncan
+
+    class Text16(udsoncan.DidCodec):
+        def decode(self, payload):
+            return bytes(payload).split(b"\0", 1)[0].decode("ascii", "replace")
+
+        def __len__(self):
+            return 16
+
+    class Raw(udsoncan.DidCodec):
+        def encode(self, value):
+            return bytes(value)
+
+        def decode(self, payload):
+            return bytes(payload)
+
+        def __len__(self):
+            raise udsoncan.DidCodec.ReadAllRemainingData
+
+    class Record(udsoncan.DidCodec):
+        def __init__(self, cls):
+            super().__init__()
+            self.cls = cls
+
+        def decode(self, payload):
+            return self.cls(*self.cls.FORMAT.unpack(bytes(payload)))
+
+        def __len__(self):
+            return self.cls.FORMAT.size
+
+    return {DID_SERIAL: Text16(), DID_SW_VERSION: Text16(), DID_ACTIVE_BLOCK: Raw(),
+            DID_STAGED_BLOCK: Raw(), DID_STORE_STATUS: Record(StoreStatusRecord),
+            DID_SENSOR_STATUS: Record(SensorStatusRecord), DID_SENSOR_INFO: Record(SensorInfo)}
+
+
+@dataclass(frozen=True)
+class UploadOutcome:
+    """What :meth:`CanSensor.upload_block` left on the unit: ``kept`` is ``"new"`` (the uploaded
+    block is active), ``"old"`` (the previous block is still active) or ``"none"`` (uncalibrated);
+    ``reset_during`` names the step a unit reset interrupted (None: no reset)."""
+
+    kept: Literal["new", "old", "none"]
+    state: ParameterState
+    reset_during: str | None = None
+
+
+# ------------------------------------------------------------------------------------------------
+# the driver
+# ------------------------------------------------------------------------------------------------
+class CanSensorSettings(CanBusSettings):
+    """The bus (interface, channel, bitrate, fd, data_bitrate, options) plus the UDS link."""
+
+    name: str = "sensor"
+    request_id: int = Field(0x740, ge=0, le=0x7FF)
+    response_id: int = Field(0x748, ge=0, le=0x7FF)
+    #: time to the (complete) response of one request; a 4 KB TransferData at 1 Mbit/s takes ~80 ms
+    p2_timeout_s: float = Field(1.0, gt=0)
+    #: overall limit of one request, NRC 0x78 'response pending' included
+    request_timeout_s: float = Field(5.0, gt=0)
+    #: repeats of one TransferData block after a lost or garbled response
+    transfer_retries: int = Field(2, ge=0, le=10)
+    #: where the unit secret comes from: the key store (real units) or the documented demo key
+    key_source: Literal["store", "demo"] = "store"
+    key_store_path: str | None = None
+    dbc_path: str = str(DBC_PATH)
+
+
+class CanSensor(SensorUnderTest):
+    """SensorUnderTest over UDS on CAN (see the module docstring)."""
+
+    Settings = CanSensorSettings
+
+    def __init__(self, settings: CanSensorSettings):
+        super().__init__()
+        if isinstance(settings, dict):
+            settings = CanSensorSettings.model_validate(settings)
+        self.settings = settings
+        self.name = settings.name
+        self._bus = None
+        self._tp = None
+        self._client = None
+        self._db = None
+        self._lock = threading.RLock()
+        self._status_lock = threading.Lock()
+        self._heartbeat: dict | None = None
+        self._store_frame: dict | None = None
+        self._heartbeat_t = 0.0
+        self._uptime_ms: int | None = None
+        self._reset_seen = False
+        self._bus_error: str | None = None
+        self._corrupt_frames = 0
+        self._session = SESSIONS["default"]
+        self._identity: SensorIdentity | None = None
+        self._last_staged: bytes | None = None
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    def _open(self) -> None:
+        import cantools
+        import isotp
+        from udsoncan.client import Client
+        from udsoncan.connections import PythonIsoTpConnection
+
+        s = self.settings
+        try:
+            self._db = cantools.database.load_file(s.dbc_path)
+        except (OSError, cantools.database.errors.Error) as exc:
+            raise DriverConfigError(f"cannot load the sensor DBC {s.dbc_path}: {exc}", device=self.name) from exc
+        self._bus = open_bus(s, device=self.name)
+        brs = bool(s.fd and s.data_bitrate and s.data_bitrate != s.bitrate)
+        params = {"stmin": 0, "blocksize": 0, "tx_padding": 0xCC, "tx_data_length": 64 if s.fd else 8,
+                  "can_fd": s.fd, "bitrate_switch": brs, "max_frame_size": 4095,
+                  "rx_flowcontrol_timeout": int(s.p2_timeout_s * 1000),
+                  "rx_consecutive_frame_timeout": int(s.p2_timeout_s * 1000)}
+        address = isotp.Address(isotp.AddressingMode.Normal_11bits, txid=s.request_id, rxid=s.response_id)
+        self._tp = isotp.TransportLayer(rxfn=self._rx, txfn=self._tx, address=address, params=params,
+                                        error_handler=self._tp_error, read_timeout=0.05)
+        conn = PythonIsoTpConnection(self._tp, name=self.name)
+        cfg = {"exception_on_negative_response": True, "exception_on_invalid_response": True,
+               "exception_on_unexpected_response": True, "use_server_timing": False,
+               "p2_timeout": s.p2_timeout_s, "p2_star_timeout": s.request_timeout_s,
+               "request_timeout": s.request_timeout_s, "data_identifiers": _codecs(),
+               "server_address_format": 32, "server_memorysize_format": 32}
+        self._client = Client(conn, config=cfg)
+        try:
+            self._client.open()
+        except Exception as exc:  # noqa: BLE001 - wrap whatever the stack raises on start
+            self._bus.shutdown()
+            raise CommsError(f"cannot start the ISO-TP/UDS link: {exc}", device=self.name) from exc
+        self._session = SESSIONS["default"]
+
+    def _close(self) -> None:
+        try:
+            if self._client is not None:
+                self._client.close()
+        finally:
+            self._client = self._tp = None
+            if self._bus is not None:
+                try:
+                    self._bus.shutdown()
+                except Exception:  # noqa: BLE001 - closing a dead adapter
+                    pass
+                self._bus = None
+
+    # -- bus callbacks (ISO-TP threads) --------------------------------------------------------
+    def _rx(self, timeout: float):
+        """ISO-TP's read function: the next frame of the UDS response id within ``timeout``. Status
+        frames are decoded on the way, garbled adapter lines counted and skipped (returning None
+        for them would make can-isotp idle-sleep once per skipped frame)."""
+        import isotp
+
+        bus = self._bus
+        if bus is None:
+            time.sleep(timeout)
+            return None
+        deadline = time.monotonic() + timeout
+        while True:
+            left = max(0.0, deadline - time.monotonic())
+            try:
+                msg = bus.recv(left)
+            except ValueError as exc:           # a garbled adapter line (python-can's parser)
+                self._corrupt_frames += 1
+                log.debug("%s: garbled CAN frame from the adapter: %s", self.name, exc)
+                continue
+            except Exception as exc:  # noqa: BLE001 - any adapter failure (can.CanError, serial, OS)
+                if self._bus_error is None:
+                    self._bus_error = f"{type(exc).__name__}: {exc}"
+                time.sleep(min(timeout, 0.05))
+                return None
+            if msg is None:
+                return None
+            if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+                pass
+            elif msg.arbitration_id == self.settings.response_id:
+                return isotp.CanMessage(arbitration_id=msg.arbitration_id, data=msg.data, extended_id=False,
+                                        is_fd=msg.is_fd, bitrate_switch=msg.bitrate_switch)
+            elif msg.arbitration_id in (HEARTBEAT_ID, STORE_STATUS_ID):
+                self._status_frame(msg)
+            if time.monotonic() >= deadline:
+                return None
+
+    def _tx(self, msg) -> None:
+        import can
+
+        try:
+            self._bus.send(can.Message(arbitration_id=msg.arbitration_id, data=msg.data,
+                                       is_extended_id=msg.is_extended_id, is_fd=msg.is_fd,
+                                       bitrate_switch=msg.bitrate_switch))
+        except Exception as exc:  # noqa: BLE001 - recorded, reported by the requesting call
+            if self._bus_error is None:
+                self._bus_error = f"{type(exc).__name__}: {exc}"
+
+    def _tp_error(self, exc) -> None:
+        log.debug("%s: ISO-TP: %s", self.name, exc)
+
+    def _status_frame(self, msg) -> None:
+        try:
+            sig = self._db.decode_message(msg.arbitration_id, bytes(msg.data), decode_choices=False)
+        except Exception as exc:  # noqa: BLE001 - a bad status frame is logged, not fatal
+            log.debug("%s: undecodable status frame %03X: %s", self.name, msg.arbitration_id, exc)
+            return
+        with self._status_lock:
+            if msg.arbitration_id == HEARTBEAT_ID:
+                up = int(sig["UptimeMs"])
+                if self._uptime_ms is not None and up < self._uptime_ms:
+                    self._reset_seen = True
+                self._uptime_ms = up
+                self._heartbeat = {k: int(v) for k, v in sig.items()}
+                self._heartbeat_t = time.monotonic()
+            else:
+                self._store_frame = {k: int(v) for k, v in sig.items()}
+
+    # -- UDS plumbing --------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def _uds(self, what: str):
+        """Run one UDS exchange, mapping every library error to the drivers hierarchy."""
+        import can
+        from udsoncan import exceptions as ux
+
+        self._require_open()
+        if self._bus_error is not None:
+            raise CommsError(f"{what}: CAN adapter failed: {self._bus_error}", device=self.name)
+        try:
+            with self._lock:
+                yield self._client
+        except ux.NegativeResponseException as exc:
+            code = exc.response.code
+            raise ProtocolError(f"{what}: negative response 0x{code:02X} {nrc_name(code)}",
+                                code=code, device=self.name) from exc
+        except ux.TimeoutException as exc:
+            if self._bus_error is not None:
+                raise CommsError(f"{what}: CAN adapter failed: {self._bus_error}", device=self.name) from exc
+            extra = (f" ({self._corrupt_frames} garbled CAN frames received)" if self._corrupt_frames else "")
+            raise DriverTimeout(f"{what}: no response within {self.settings.p2_timeout_s:g} s{extra}",
+                                device=self.name) from exc
+        except (ux.InvalidResponseException, ux.UnexpectedResponseException) as exc:
+            raise CommsError(f"{what}: malformed response: {exc}", device=self.name) from exc
+        except (can.CanError, OSError) as exc:
+            raise CommsError(f"{what}: CAN bus error: {exc}", device=self.name) from exc
+
+    def _read_did(self, did: int, what: str):
+        with self._uds(what) as c:
+            return c.read_data_by_identifier(did).service_data.values[did]
+
+    def _routine(self, rid: int, data: bytes, what: str) -> bytes:
+        with self._uds(what) as c:
+            resp = c.start_routine(rid, data=data)
+        return bytes(resp.service_data.routine_status_record or b"")
+
+    # -- reset detection ----------------------------------------------------------------------
+    def sensor_status(self) -> SensorStatusRecord:
+        """DID 0xFD03: session, security, uptime, frames captured ..."""
+        rec = self._read_did(DID_SENSOR_STATUS, "read sensor status")
+        with self._status_lock:
+            if self._uptime_ms is not None and rec.uptime_ms < self._uptime_ms:
+                self._reset_seen = True
+            self._uptime_ms = rec.uptime_ms
+        return rec
+
+    def _raise_if_rebooted(self, during: str, exc: Exception) -> None:
+        """After a failed exchange: raise SensorReset (from ``exc``) if the unit rebooted (its uptime
+        went back, or it dropped to the default session unasked); else return."""
+        believed = self._session
+        try:
+            st = self.sensor_status()
+        except (DriverTimeout, CommsError):
+            return
+        rebooted = self._reset_seen or (believed != SESSIONS["default"] and st.session == SESSIONS["default"]
+                                        and st.uptime_ms < 5000)
+        if not rebooted:
+            return
+        self._reset_seen = False
+        self._session = st.session
+        try:
+            state = self.parameter_state()
+        except (DriverTimeout, CommsError, ProtocolError):
+            state = None
+        kept = f"; store after the reboot: {_describe(state)}" if state is not None else ""
+        raise SensorReset(f"unit reset during {during} (uptime now {st.uptime_ms} ms, session "
+                          f"{st.session_name}){kept}", during=during, state=state, device=self.name) from exc
+
+    def _abort_upload(self) -> None:
+        """Best effort after a failed readout: re-entering the session ends the unit's upload."""
+        try:
+            with self._uds("abort upload") as c:
+                c.change_session(self._session)
+        except (DriverTimeout, CommsError, ProtocolError):
+            pass
+
+    # -- SensorUnderTest -----------------------------------------------------------------------
+    def identify(self) -> SensorIdentity:
+        with self._uds("identify") as c:
+            vals = c.read_data_by_identifier([DID_SERIAL, DID_SW_VERSION]).service_data.values
+        self._identity = SensorIdentity(serial=vals[DID_SERIAL], software_version=vals[DID_SW_VERSION])
+        return self._identity
+
+    def sensor_info(self) -> SensorInfo:
+        return self._read_did(DID_SENSOR_INFO, "read sensor info")
+
+    def enter_session(self, session: str) -> None:
+        if session not in SESSIONS:
+            raise DriverStateError(f"unknown session {session!r} (known: {', '.join(SESSIONS)})", device=self.name)
+        with self._uds(f"enter {session} session") as c:
+            c.change_session(SESSIONS[session])
+        self._session = SESSIONS[session]
+
+    def session(self) -> str:
+        """The session the unit reports now (DID 0xFD03)."""
+        st = self.sensor_status()
+        self._session = st.session
+        return st.session_name
+
+    def _secret(self) -> bytes:
+        s = self.settings
+        if s.key_source == "demo":
+            return DEMO_KEY
+        serial = (self._identity or self.identify()).serial
+        path = Path(os.path.expanduser(s.key_store_path or os.environ.get(KEY_STORE_ENV) or DEFAULT_KEY_STORE))
+        try:
+            doc = json.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise DriverConfigError(f"key store {path} not found (set key_store_path or ${KEY_STORE_ENV})",
+                                    device=self.name) from None
+        except (OSError, ValueError) as exc:
+            raise DriverConfigError(f"key store {path} unreadable: {exc}", device=self.name) from exc
+        keys = doc.get("units", doc) if isinstance(doc, dict) else {}
+        entry = keys.get(serial) if isinstance(keys, dict) else None
+        if entry is None:
+            raise DriverConfigError(f"key store {path} has no secret for unit {serial!r}", device=self.name)
+        try:
+            secret = bytes.fromhex(entry)
+        except (TypeError, ValueError):
+            secret = b""
+        if len(secret) != 32:
+            raise DriverConfigError(f"key store {path}: the secret of unit {serial!r} must be 64 hex "
+                                    f"digits (32 bytes)", device=self.name)
+        return secret
+
+    def unlock(self) -> None:
+        secret = self._secret()
+        with self._uds("SecurityAccess requestSeed") as c:
+            seed = bytes(c.request_seed(1).service_data.seed)
+        if not any(seed):
+            return                          # already unlocked (ISO 14229: all-zero seed)
+        key = hmac.new(secret, seed, hashlib.sha256).digest()
+        with self._uds("SecurityAccess sendKey") as c:
+            c.send_key(2, key)
+
+    def capture(self, windows: Sequence[Window] | None = None) -> Frame:
+        wins = list(windows) if windows else []
+        options = bytes([len(wins)]) + b"".join(struct.pack("<HHHH", w.col0, w.row0, w.width, w.height)
+                                                for w in wins)
+        if self._session == SESSIONS["default"]:
+            self.enter_session("extended")
+        try:
+            status = self._routine(RID_CAPTURE, options, "capture")
+        except ProtocolError as exc:
+            if exc.code not in (0x22, 0x7F):
+                raise
+            # a reboot, the session's S3 timeout (the table moved for > 5 s), or an upload left
+            # active by a failed readout: re-enter the session (ends any upload) and capture again
+            self._raise_if_rebooted("capture", exc)
+            self.enter_session("extended" if self._session == SESSIONS["default"] else SESSION_NAMES[self._session])
+            status = self._routine(RID_CAPTURE, options, "capture")
+        frame_id, ts_ms, total, n_echo = struct.unpack("<IIIB", status[:13])
+        try:
+            data = self._read_frame(total)
+        except SensorReset:
+            raise
+        except (DriverTimeout, CommsError, ProtocolError):
+            self._abort_upload()
+            raise
+        if not wins:
+            info_w, info_h = self._frame_size(total)
+            pix = np.frombuffer(data, "<u2").reshape(info_h, info_w).astype(np.uint16)
+            return Frame(frame_id=frame_id, timestamp_s=ts_ms / 1000.0, pixels=pix)
+        out, off = [], 0
+        for w in wins:
+            n = w.width * w.height * 2
+            out.append(np.frombuffer(data[off:off + n], "<u2").reshape(w.height, w.width).astype(np.uint16))
+            off += n
+        return Frame(frame_id=frame_id, timestamp_s=ts_ms / 1000.0, windows=wins, window_pixels=out)
+
+    def _frame_size(self, total: int) -> tuple[int, int]:
+        if not hasattr(self, "_info"):
+            self._info = self.sensor_info()
+        w, h = self._info.width, self._info.height
+        if 2 * w * h != total:
+            raise CommsError(f"full frame of {total} bytes does not match the sensor's {w}x{h}", device=self.name)
+        return w, h
+
+    def _read_frame(self, total: int) -> bytes:
+        """RequestUpload of the captured frame image, TransferData blocks, RequestTransferExit."""
+        from udsoncan import DataFormatIdentifier, MemoryLocation
+
+        loc = MemoryLocation(FRAME_BASE_ADDRESS, total, address_format=32, memorysize_format=32)
+        try:
+            with self._uds("RequestUpload") as c:
+                c.request_upload(loc, dfi=DataFormatIdentifier(0, 0))
+        except (ProtocolError, DriverTimeout) as exc:
+            self._raise_if_rebooted("frame readout (RequestUpload)", exc)
+            raise
+        data = bytearray()
+        bsc = 1
+        while len(data) < total:
+            data += self._transfer_block(bsc, len(data), total)
+            bsc = (bsc + 1) & 0xFF
+        if len(data) != total:
+            raise CommsError(f"frame readout: {len(data)} bytes received, {total} announced", device=self.name)
+        try:
+            with self._uds("RequestTransferExit") as c:
+                c.request_transfer_exit()
+        except (ProtocolError, DriverTimeout) as exc:
+            self._raise_if_rebooted("frame readout (RequestTransferExit)", exc)
+            raise
+        return bytes(data)
+
+    def _transfer_block(self, bsc: int, have: int, total: int) -> bytes:
+        last: Exception | None = None
+        for _attempt in range(self.settings.transfer_retries + 1):
+            try:
+                with self._uds(f"TransferData block {bsc}") as c:
+                    resp = c.transfer_data(bsc)
+                chunk = bytes(resp.service_data.parameter_records or b"")
+                if not chunk:
+                    raise CommsError(f"TransferData block {bsc}: empty block", device=self.name)
+                return chunk
+            except DriverTimeout as exc:       # a lost or garbled frame: ask for the same block again
+                last = exc
+            except ProtocolError as exc:
+                self._raise_if_rebooted(f"frame readout (TransferData block {bsc}, byte {have} of {total})", exc)
+                raise
+        self._raise_if_rebooted(f"frame readout (TransferData block {bsc}, byte {have} of {total})", last)
+        raise last
+
+    # -- parameter block -----------------------------------------------------------------------
+    def read_active_block(self) -> bytes:
+        return self._read_did(DID_ACTIVE_BLOCK, "read active block")
+
+    def read_staged_block(self) -> bytes:
+        try:
+            return self._read_did(DID_STAGED_BLOCK, "read staged block")
+        except (ProtocolError, DriverTimeout) as exc:
+            self._raise_if_rebooted("staged block readback", exc)
+            raise
+
+    def write_staged_block(self, block: bytes) -> None:
+        block = bytes(block)
+        try:
+            with self._uds("write staged block") as c:
+                c.write_data_by_identifier(DID_STAGED_BLOCK, block)
+        except (ProtocolError, DriverTimeout) as exc:
+            self._raise_if_rebooted("staged block write", exc)
+            raise
+        self._last_staged = block
+
+    def store_status(self) -> StoreStatusRecord:
+        return self._read_did(DID_STORE_STATUS, "read store status")
+
+    def parameter_state(self) -> ParameterState:
+        return self.store_status().parameter_state()
+
+    def commit_staged_block(self) -> ParameterState:
+        try:
+            status = self._routine(RID_COMMIT, b"", "commit staged block")
+        except ProtocolError as exc:
+            if exc.code == 0x31:
+                reason = self.store_status().last_commit_result
+                raise ProtocolError(f"{exc}: the unit refused the block: {COMMIT_REASONS.get(reason, '?')} "
+                                    f"(reason 0x{reason:02X})", code=exc.code, device=self.name) from exc
+            self._raise_if_rebooted("commit", exc)
+            raise
+        except DriverTimeout as exc:
+            self._raise_if_rebooted("commit", exc)
+            raise
+        self._last_staged = None
+        return self.parameter_state()
+
+    def upload_block(self, block: bytes) -> UploadOutcome:
+        """The whole upload: programming session, unlock, write, read back (must be identical),
+        commit, read back the active block. A unit reset at any step ends in an :class:`UploadOutcome`
+        that says which block the unit kept (by the active block's CRC); other errors propagate."""
+        block = bytes(block)
+        new_crc = struct.unpack("<I", block[-4:])[0] if len(block) >= 4 else None
+        self.sensor_status()                 # the uptime baseline that reveals a reboot
+        before = self.parameter_state()
+        step = "programming session"
+        try:
+            self.enter_session("programming")
+            step = "unlock"
+            self.unlock()
+            step = "staged block write"
+            self.write_staged_block(block)
+            step = "staged block readback"
+            if self.read_staged_block() != block:
+                raise CommsError("staged block readback differs from the block written", device=self.name)
+            step = "commit"
+            state = self.commit_staged_block()
+            step = "active block readback"
+            if self.read_active_block() != block:
+                raise CommsError("active block differs from the block committed", device=self.name)
+            return UploadOutcome("new", state)
+        except (SensorReset, DriverTimeout, ProtocolError) as exc:
+            during = exc.during if isinstance(exc, SensorReset) else step
+            if not isinstance(exc, SensorReset):
+                try:
+                    self._raise_if_rebooted(step, exc)
+                except SensorReset as reset:
+                    exc = reset
+                if not isinstance(exc, SensorReset):
+                    raise
+            state = exc.state or self.parameter_state()
+            self._session = SESSIONS["default"]
+            if state.status is StoreStatus.UNCALIBRATED:
+                kept = "none"
+            elif state.active_crc32 == new_crc:
+                kept = "new"
+            elif before.status is StoreStatus.VALID and state.active_crc32 == before.active_crc32:
+                kept = "old"
+            else:
+                raise HardwareFault(f"after a reset during {during} the active block (CRC "
+                                    f"0x{state.active_crc32:08X}) is neither the old nor the new one",
+                                    fault="foreign_block", device=self.name) from exc
+            return UploadOutcome(kept, state, reset_during=during)
+
+    # -- on-board camera model ----------------------------------------------------------------
+    def cam2world(self, pixels_uv):
+        uv = np.asarray(pixels_uv, float).reshape(-1, 2)
+        out = []
+        for i in range(0, len(uv), MAX_POINTS):
+            part = uv[i:i + MAX_POINTS]
+            rec = self._routine(RID_CAM2WORLD, bytes([len(part)]) + part.astype("<f8").tobytes(), "cam2world")
+            out.append(np.frombuffer(rec[1:1 + 24 * len(part)], "<f8").reshape(-1, 3))
+        return np.concatenate(out) if out else np.zeros((0, 3))
+
+    def world2cam(self, rays_xyz):
+        xyz = np.asarray(rays_xyz, float).reshape(-1, 3)
+        out = []
+        for i in range(0, len(xyz), MAX_POINTS):
+            part = xyz[i:i + MAX_POINTS]
+            rec = self._routine(RID_WORLD2CAM, bytes([len(part)]) + part.astype("<f8").tobytes(), "world2cam")
+            out.append(np.frombuffer(rec[1:1 + 16 * len(part)], "<f8").reshape(-1, 2))
+        return np.concatenate(out) if out else np.zeros((0, 2))
+
+    # -- status frames, reset, safe state -----------------------------------------------------
+    def status(self) -> dict:
+        """The last decoded heartbeat and store-status frames (DBC signal names) and the heartbeat's
+        age in seconds (None before the first one)."""
+        with self._status_lock:
+            age = time.monotonic() - self._heartbeat_t if self._heartbeat else None
+            return {"heartbeat": dict(self._heartbeat or {}), "store_status": dict(self._store_frame or {}),
+                    "heartbeat_age_s": age, "reset_seen": self._reset_seen}
+
+    def wait_heartbeat(self, timeout_s: float) -> dict:
+        """Block until a heartbeat frame arrives; DriverTimeout if none does in ``timeout_s``."""
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout_s:
+            with self._status_lock:
+                if self._heartbeat and self._heartbeat_t > t0:
+                    return dict(self._heartbeat)
+            time.sleep(0.01)
+        raise DriverTimeout(f"no heartbeat (0x{HEARTBEAT_ID:03X}) within {timeout_s:g} s", device=self.name)
+
+    def ecu_reset(self, hard: bool = True) -> None:
+        with self._uds("ECUReset") as c:
+            c.ecu_reset(0x01 if hard else 0x03)
+        self._session = SESSIONS["default"]
+        with self._status_lock:
+            self._uptime_ms = None
+
+    def safe_state(self) -> list[str]:
+        """Back to the default session (aborts an upload, discards a staged block)."""
+        try:
+            self.enter_session("default")
+            return []
+        except Exception as exc:  # noqa: BLE001 - best effort, reported
+            return [f"{self.name}: return to the default session failed: {exc}"]
+
+
+def _describe(state: ParameterState | None) -> str:
+    if state is None or state.status is StoreStatus.UNCALIBRATED:
+        return "uncalibrated"
+    return f"slot {state.active_slot}, sequence {state.active_sequence}, CRC 0x{state.active_crc32:08X}"

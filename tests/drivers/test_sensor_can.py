@@ -1,0 +1,339 @@
+"""The CAN sensor driver (drivers/sensor_can.py) against the simulated sensor (drivers/sim/sensor_slcan.py)
+over the real transport: python-can's slcan interface on socket://127.0.0.1:PORT, ISO-TP (can-isotp),
+UDS (udsoncan), the firmware's C library behind the simulator. Each fault shows the driver's typed
+error and that the unit is left consistent (it answers and keeps a valid block afterwards)."""
+from __future__ import annotations
+
+import json
+import struct
+import time
+
+import numpy as np
+import pytest
+
+from drivers import registry
+from drivers.errors import CommsError, DriverConfigError, DriverTimeout, ProtocolError
+from drivers.interfaces import StoreStatus, Window
+from drivers.sensor_can import SensorReset
+from drivers.sim.control import ControlClient
+from drivers.sim.launcher import start_simulators
+
+SERIAL = "IRHS-T-0001"
+P2_S = 0.5
+
+
+@pytest.fixture(scope="module")
+def truth_path(tmp_path_factory):
+    return tmp_path_factory.mktemp("sensor") / "truth.json"
+
+
+@pytest.fixture(scope="module")
+def sim(truth_path):
+    cfg = {"time_scale": 0, "seed": 3,
+           "devices": [{"kind": "sensor_slcan", "name": "sensor", "serial": SERIAL, "seed": 5,
+                        "truth_path": str(truth_path), "ideal_frames": True}]}
+    with start_simulators(cfg) as handle:
+        yield handle
+
+
+@pytest.fixture(scope="module")
+def sctl(sim):
+    ep = sim.endpoint("sensor")
+    client = ControlClient(ep["host"], ep["control_port"])
+    yield client
+    client.close()
+
+
+def make_sensor(sim, url_key="url", **extra):
+    ep = sim.endpoint("sensor")
+    settings = {"interface": "slcan", "channel": ep[url_key], "bitrate": 1_000_000,
+                "options": {"sleep_after_open": 0}, "p2_timeout_s": P2_S, "key_source": "demo", **extra}
+    return registry.create("sensor", "uds_can", settings)
+
+
+@pytest.fixture
+def sensor(sim, sctl):
+    sctl.call("clear_faults")
+    sim.control.clear_faults()
+    sctl.call("power_cycle")
+    drv = make_sensor(sim)
+    with drv:
+        yield drv
+    sctl.call("clear_faults")
+    sim.control.clear_faults()
+
+
+def block_for(serial: str, run_id: str, u0: float = 195.0) -> bytes:
+    from host.calibration.models import TABLE2_TRUE_INTRINSICS
+    from host.paramblock import CalibrationMeta, encode
+
+    model = TABLE2_TRUE_INTRINSICS.with_params([u0, *TABLE2_TRUE_INTRINSICS.params[1:]])
+    return encode(serial, model, CalibrationMeta(1_765_000_000, "SIM-STATION-01", run_id, 0.12, "test-1"))
+
+
+def crc_of(block: bytes) -> int:
+    return struct.unpack("<I", block[-4:])[0]
+
+
+def committed(sensor, block: bytes):
+    sensor.enter_session("programming")
+    sensor.unlock()
+    sensor.write_staged_block(block)
+    state = sensor.commit_staged_block()
+    sensor.enter_session("default")
+    return state
+
+
+# ------------------------------------------------------------------------------------------ basics
+@pytest.mark.parametrize("url_key", ["socket_url", "url"])
+def test_identify_heartbeat_capture_over_socket_urls(sim, sctl, url_key):
+    """python-can's slcan over pyserial's plain socket:// and over the buffered bufsocket://."""
+    assert sim.endpoint("sensor")[url_key].startswith({"socket_url": "socket://", "url": "bufsocket://"}[url_key])
+    sctl.call("power_cycle")
+    with make_sensor(sim, url_key=url_key) as sensor:
+        ident = sensor.identify()
+        assert ident.serial == SERIAL
+        assert ident.software_version == "IRHSFW-1.0.0"
+        hb = sensor.wait_heartbeat(2.0)
+        assert hb["Session"] == 1
+        assert set(hb) >= {"Counter", "Calibrated", "UptimeMs", "ActiveSlot", "LastCommitResult"}
+        fr = sensor.capture([Window(100, 100, 24, 24), Window(200, 50, 24, 24), Window(10, 10, 24, 24)])
+        assert [p.shape for p in fr.window_pixels] == [(24, 24)] * 3
+
+
+def test_bus_from_explicit_settings_only(sim, monkeypatch, tmp_path):
+    # a can.conf / CAN_* environment pointing elsewhere must not be read
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    monkeypatch.setenv("CAN_CHANNEL", "nowhere")
+    (tmp_path / "can.conf").write_text("[default]\ninterface = virtual\nchannel = nowhere\n")
+    monkeypatch.setenv("HOME", str(tmp_path))
+    with make_sensor(sim) as drv:
+        assert drv.identify().serial == SERIAL
+    with pytest.raises(DriverConfigError, match="not available|cannot be loaded|refused"):
+        with make_sensor(sim, interface="no_such_interface"):
+            pass
+
+
+def test_capture_full_and_windows_match_the_truth(sim, truth_path):
+    from host.calibration.obsio import parse_result_json
+    from host.frames import RenderSettings, render_frame
+
+    doc = json.loads(truth_path.read_text())
+    assert doc["serial"] == SERIAL
+    model, ex = parse_result_json(truth_path.read_text(), str(truth_path))
+    with make_sensor(sim, p2_timeout_s=2.0) as sensor:
+        full = sensor.capture(None)
+        wins = [Window(10, 20, 24, 24), Window(300, 250, 16, 8), Window(0, 0, 1, 1)]
+        fr = sensor.capture(wins)
+    assert full.pixels.shape == (288, 384) and full.pixels.dtype == np.uint16
+    assert fr.frame_id == full.frame_id + 1
+    assert [p.shape for p in fr.window_pixels] == [(24, 24), (8, 16), (1, 1)]
+    # ideal frames: no temporal noise, so the unit's frames equal a local render of its truth
+    x, z = sim.control.table_pose_deg()
+    temps = [sim.control.state()["heaters"][str(i)]["temp_c"] for i in (1, 2, 3)]
+    local = render_frame(model, ex, temps, x, z, RenderSettings.ideal().replace(sensor_seed=20231 + 5))
+    assert np.array_equal(full.pixels, local.pixels)
+    for w, p in zip(wins, fr.window_pixels):
+        assert np.array_equal(p, local.pixels[w.row0:w.row0 + w.height, w.col0:w.col0 + w.width])
+
+
+def test_negative_responses_are_protocol_errors(sensor):
+    with pytest.raises(ProtocolError) as e:
+        sensor.write_staged_block(b"\x00" * 20)          # default session
+    assert e.value.code == 0x7F and "serviceNotSupportedInActiveSession" in str(e.value)
+    sensor.enter_session("programming")
+    with pytest.raises(ProtocolError) as e:
+        sensor.write_staged_block(b"\x00" * 20)          # locked
+    assert e.value.code == 0x33 and "securityAccessDenied" in str(e.value)
+    sensor.unlock()
+    sensor.write_staged_block(block_for("SOMEONE-ELSE", "r1"))
+    with pytest.raises(ProtocolError) as e:
+        sensor.commit_staged_block()
+    assert e.value.code == 0x31 and "serial" in str(e.value)
+    with pytest.raises(ProtocolError) as e:
+        sensor.capture([Window(380, 0, 10, 10)])         # outside the image
+    assert e.value.code == 0x31
+
+
+def test_key_store_outside_the_repository(sim, tmp_path, sctl):
+    sctl.call("power_cycle")
+    store = tmp_path / "keys.json"
+    with make_sensor(sim, key_source="store", key_store_path=str(store)) as drv:
+        drv.enter_session("extended")
+        with pytest.raises(DriverConfigError, match="not found"):
+            drv.unlock()
+        store.write_text(json.dumps({SERIAL: "00" * 32}))
+        with pytest.raises(ProtocolError) as e:
+            drv.unlock()
+        assert e.value.code == 0x35 and "invalidKey" in str(e.value)
+        store.write_text(json.dumps({SERIAL: b"irhs-demo-secret-not-for-flight!".hex()}))
+        drv.unlock()
+        assert drv.sensor_status().security_unlocked
+
+
+def test_upload_commit_readback_and_onboard_model(sensor):
+    from host.calibration.models import TABLE2_TRUE_INTRINSICS
+
+    block = block_for(SERIAL, "run-basic", u0=196.5)
+    out = sensor.upload_block(block)
+    assert out.kept == "new" and out.reset_during is None
+    assert out.state.status is StoreStatus.VALID and out.state.active_crc32 == crc_of(block)
+    assert sensor.read_active_block() == block
+    model = TABLE2_TRUE_INTRINSICS.with_params([196.5, *TABLE2_TRUE_INTRINSICS.params[1:]])
+    uv = np.array([[50.0, 60.0], [200.0, 100.0], [350.0, 270.0]] * 50)   # 150 points: two routines
+    rays = sensor.cam2world(uv)
+    assert rays.shape == (150, 3)
+    assert np.allclose(np.linalg.norm(rays, axis=1), 1.0)
+    back = sensor.world2cam(rays)
+    assert np.allclose(back, uv, atol=1e-6)
+    ref = model.unproject(uv)
+    ref = ref / np.linalg.norm(ref, axis=-1, keepdims=True)
+    assert np.allclose(rays, ref, atol=1e-9)
+
+
+# ------------------------------------------------------------------------------------------ faults
+def test_lost_frame_is_recovered_by_repeating_the_block(sensor, sctl):
+    sctl.call("set_fault", fault={"kind": "drop_frames", "count": 1, "after": 40})
+    fr = sensor.capture([Window(0, 0, 64, 32)])          # 4 KB: two TransferData blocks
+    assert fr.window_pixels[0].shape == (32, 64)
+    assert sctl.call("state")["stats"]["dropped"] == 1
+
+
+def test_persistent_frame_loss_times_out_then_unit_answers(sensor, sctl):
+    sctl.call("set_fault", fault={"kind": "drop_frames", "count": None, "after": 10})
+    with pytest.raises(DriverTimeout, match="TransferData"):
+        sensor.capture([Window(0, 0, 64, 32)])
+    sctl.call("clear_faults")
+    assert sensor.capture([Window(0, 0, 8, 8)]).window_pixels[0].shape == (8, 8)
+
+
+def test_corrupted_frames_are_reported(sensor, sctl):
+    sctl.call("set_fault", fault={"kind": "corrupt_frames", "count": None, "after": 10})
+    with pytest.raises(DriverTimeout, match="garbled"):
+        sensor.capture([Window(0, 0, 32, 32)])
+    sctl.call("clear_faults")
+    sctl.call("set_fault", fault={"kind": "corrupt_frames", "count": 1, "after": 10})
+    assert sensor.capture([Window(0, 0, 32, 32)]).window_pixels[0].shape == (32, 32)
+
+
+def test_delayed_reply_times_out_and_next_request_works(sensor, sctl):
+    sctl.call("set_fault", fault={"kind": "delay", "delay_s": 2 * P2_S, "count": 1})
+    with pytest.raises(DriverTimeout, match="no response"):
+        sensor.identify()
+    time.sleep(2 * P2_S)          # the late reply arrives; the driver drops it before the next request
+    assert sensor.identify().serial == SERIAL
+
+
+def test_lost_comms_is_a_timeout(sensor, sctl):
+    sctl.call("set_fault", fault={"kind": "silent", "count": None})
+    with pytest.raises(DriverTimeout):
+        sensor.parameter_state()
+    assert sensor.safe_state()                       # reported, not raised
+    sctl.call("clear_faults")
+    assert sensor.identify().serial == SERIAL
+
+
+def test_adapter_lost_is_a_comms_error(sim, sctl):
+    sctl.call("power_cycle")
+    drv = make_sensor(sim)
+    with drv:
+        assert drv.identify().serial == SERIAL
+        sctl.call("set_fault", fault={"kind": "adapter_lost"})
+        with pytest.raises(CommsError) as e:
+            drv.identify()
+        assert not isinstance(e.value, DriverTimeout) or "adapter" in str(e.value)
+    with make_sensor(sim) as again:                  # a new connection: the unit is fine
+        assert again.identify().serial == SERIAL
+
+
+def test_host_comm_faults_apply_to_the_sensor(sensor, sim):
+    sim.control.set_fault("exception", device="sensor", code=0x22, count=1)
+    with pytest.raises(ProtocolError) as e:
+        sensor.identify()
+    assert e.value.code == 0x22 and "conditionsNotCorrect" in str(e.value)
+    sim.control.set_fault("drop", device="sensor", count=1)
+    with pytest.raises(DriverTimeout):
+        sensor.identify()
+    assert sensor.identify().serial == SERIAL
+
+
+def test_reset_during_frame_transfer(sensor, sctl):
+    sctl.call("set_fault", fault={"kind": "reset", "sid": 0x36, "skip": 1})
+    with pytest.raises(SensorReset) as e:
+        sensor.capture([Window(0, 0, 64, 32)])
+    assert "frame readout" in e.value.during and e.value.fault == "sensor_reset"
+    assert e.value.state is not None
+    fr = sensor.capture([Window(0, 0, 16, 16)])      # the driver re-enters its session
+    assert fr.window_pixels[0].shape == (16, 16)
+
+
+def test_reset_seen_on_heartbeat(sensor, sctl):
+    sensor.wait_heartbeat(2.0)
+    sensor.sensor_status()
+    sctl.call("power_cycle")
+    sensor.wait_heartbeat(2.0)
+    sensor.wait_heartbeat(2.0)
+    st = sensor.status()
+    assert st["heartbeat"]["Session"] == 1
+
+
+# --------------------------------------------------------------- upload with a reset at each step
+# (sid, skip, when): the request that triggers the reset; upload_block's requests in order are
+# 0x22 FD03 (uptime), 0x22 FD02 (state before), 0x10 02, 0x27 01, 0x27 02, 0x2E FD01, 0x22 FD01, 0x31 0201, 0x22 FD02, 0x22 FD00
+RESET_STEPS = [
+    ("session", 0x10, 0, "before", "old"),
+    ("seed", 0x27, 0, "before", "old"),
+    ("key", 0x27, 1, "before", "old"),
+    ("write", 0x2E, 0, "before", "old"),
+    ("write-answered", 0x2E, 0, "after", "old"),
+    ("readback", 0x22, 2, "before", "old"),
+    ("commit-lost", 0x31, 0, "before", "old"),
+    ("commit-answered", 0x31, 0, "after", "new"),
+    ("state-after-commit", 0x22, 3, "before", "new"),
+    ("active-readback", 0x22, 4, "before", "new"),
+]
+#: flash byte operations before the power cut during the commit: inside the erase, inside the
+#: program, around the commit mark, after the commit (then the reboot finds the new block)
+POWER_CUTS = [0, 1, 2000, 4095, 4096, 4097, 4150, 4290, 4296, 4300, 20000]
+
+
+@pytest.fixture
+def old_block(sensor):
+    block = block_for(SERIAL, "run-old", u0=194.0)
+    if sensor.parameter_state().active_crc32 != crc_of(block):
+        assert committed(sensor, block).active_crc32 == crc_of(block)
+    return block
+
+
+def _check_outcome(sensor, out, old, new):
+    active = sensor.read_active_block()
+    assert active in (old, new)
+    assert out.state.status is StoreStatus.VALID
+    assert out.kept == ("new" if active == new else "old")
+    assert out.state.active_crc32 == crc_of(active)
+    # the unit stays usable: the next upload succeeds
+    again = sensor.upload_block(old)
+    assert again.kept == "new" and sensor.read_active_block() == old
+
+
+@pytest.mark.parametrize("label,sid,skip,when,expect", RESET_STEPS, ids=[s[0] for s in RESET_STEPS])
+def test_upload_with_reset_at_each_step(sensor, sctl, old_block, label, sid, skip, when, expect):
+    new = block_for(SERIAL, f"run-new-{label}", u0=197.0)
+    sctl.call("set_fault", fault={"kind": "reset", "sid": sid, "skip": skip, "when": when})
+    out = sensor.upload_block(new)
+    assert out.reset_during is not None
+    assert out.kept == expect
+    _check_outcome(sensor, out, old_block, new)
+
+
+@pytest.mark.parametrize("n_byte_ops", POWER_CUTS)
+def test_upload_with_power_cut_during_commit(sensor, sctl, old_block, n_byte_ops):
+    new = block_for(SERIAL, f"run-cut-{n_byte_ops}", u0=197.5)
+    sctl.call("set_fault", fault={"kind": "power_cut", "n_byte_ops": n_byte_ops})
+    out = sensor.upload_block(new)
+    assert out.reset_during == "commit"
+    _check_outcome(sensor, out, old_block, new)
+    if n_byte_ops <= 4096:
+        assert out.kept == "old"
+    if n_byte_ops >= 20000:
+        assert out.kept == "new"
