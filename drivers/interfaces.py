@@ -181,6 +181,17 @@ class HeaterSupply(Driver):
     def clear_trip(self, channel: int) -> None:
         """Clear a latched protection trip (the output stays off)."""
 
+    def assert_ok(self, channel: int) -> ChannelReading:
+        """Read the channel; raise HardwareFault (``fault`` = "ovp"/"ocp"/"otp") if a protection
+        tripped. Drivers also call it right after ``output_on``."""
+        from drivers.errors import HardwareFault
+
+        reading = self.read(channel)
+        if reading.tripped:
+            raise HardwareFault(f"ch{channel}: {reading.tripped.upper()} protection tripped, output off",
+                                fault=reading.tripped, device=self.name)
+        return reading
+
     def safe_state(self) -> list[str]:
         """Switch every output off. Returns the list of problems met (empty: safe)."""
         problems = []

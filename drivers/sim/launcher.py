@@ -46,6 +46,32 @@ class SimHandle:
         except KeyError:
             raise KeyError(f"no simulated device {name!r} (have: {', '.join(self.endpoints)})") from None
 
+    def driver_settings(self, name: str) -> tuple[str, str, dict]:
+        """``(role, driver, settings)`` that connect the real driver to simulated device ``name``,
+        e.g. ``("table", "modbus_rtu", {"port": "socket://127.0.0.1:40123", "unit_id": 1})``;
+        pass to ``drivers.registry.create(role, driver, {**settings, **your_extras})``."""
+        ep = self.endpoint(name)
+        opts = next(d.options() for d in self.config.devices if d.name == name)
+        kind = ep["kind"]
+        if kind == "table_modbus_tcp":
+            return "table", "modbus_tcp", {"host": ep["host"], "port": ep["port"],
+                                           "unit_id": opts.get("unit_id", 1),
+                                           "word_order": opts.get("word_order", "big")}
+        if kind == "table_rtu":
+            return "table", "modbus_rtu", {"port": ep["url"], "unit_id": opts.get("unit_id", 1),
+                                           "word_order": opts.get("word_order", "big")}
+        if kind == "table_ascii":
+            return "table", "ascii", {"port": ep["url"]}
+        if kind == "supply_scpi":
+            return "heater", "scpi", {"host": ep["host"], "port": ep["port"]}
+        if kind == "supply_rd60xx":
+            units = opts.get("units", {1: 1, 2: 2, 3: 3})
+            where = ({"port": ep["url"]} if ep.get("framer", "rtu") == "rtu"
+                     else {"host": ep["host"], "tcp_port": ep["port"]})
+            return "heater", "rd60xx", {"units": [{"channel": int(ch), "unit_id": int(u), **where}
+                                                  for u, ch in units.items()]}
+        raise KeyError(f"no real driver known for simulated device kind {kind!r}")
+
     def running(self) -> bool:
         return self.process.poll() is None
 

@@ -16,17 +16,9 @@ TIMEOUT_S = 0.4
 
 
 def driver_settings(sim, driver: str, **extra) -> dict:
-    ep = sim.endpoint(SIM_NAME[driver])
-    if driver == "modbus_tcp":
-        return {"host": ep["host"], "port": ep["port"], "timeout_s": TIMEOUT_S, **extra}
-    if driver in ("modbus_rtu", "ascii"):
-        return {"port": ep["url"], "timeout_s": TIMEOUT_S, **extra}
-    if driver == "scpi":
-        return {"host": ep["host"], "port": ep["port"], "timeout_s": TIMEOUT_S, **extra}
-    if driver == "rd60xx":
-        return {"units": [{"channel": c, "unit_id": c, "port": ep["url"]} for c in (1, 2, 3)],
-                "timeout_s": TIMEOUT_S, **extra}
-    raise KeyError(driver)
+    role, drv, settings = sim.driver_settings(SIM_NAME[driver])
+    assert drv == driver
+    return {**settings, "timeout_s": TIMEOUT_S, **extra}
 
 
 @pytest.fixture(scope="module")
