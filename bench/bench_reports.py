@@ -7,6 +7,9 @@ the medians: the certificate (HTML + PDF, six plots) and every format (html, pdf
 csv, ocam), plus the batch report.
 
     .venv/bin/python bench/bench_reports.py [--repeat 5]
+    .venv/bin/python bench/bench_reports.py --runs-dir runs     # also time the runs stored there
+                                                               # (e.g. by `make demo`), read-only
+                                                               # outputs go to a temp directory
 """
 from __future__ import annotations
 
@@ -35,10 +38,31 @@ def _median_s(fn, repeat: int) -> float:
     return statistics.median(ts)
 
 
+def _bench_existing(runs_dir: Path, repeat: int) -> None:
+    db = runs_dir / "station.sqlite"
+    dirs = sorted(p.parent for p in runs_dir.glob("*/record.json"))
+    print(f"stored runs in {runs_dir}: {len(dirs)}")
+    with tempfile.TemporaryDirectory() as out:
+        for d in dirs:
+            data = load_run(d)
+            obs = data.table("observations")
+            n = len(obs["u"]) if obs is not None else 0
+            o = Path(out) / d.name
+            cert = _median_s(lambda: generate.render_run(d, ["html", "pdf"], db, o), repeat)
+            full = _median_s(lambda: generate.render_run(d, generate.RUN_FORMATS, db, o), repeat)
+            oc = data.record.outcome.value if data.record.outcome else "-"
+            print(f"{data.record.dut_id:12s} {oc:8s} {n:6d} points  html+pdf {cert:.3f} s  "
+                  f"all formats {full:.3f} s")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5, help="renders per unit (default 5)")
+    ap.add_argument("--runs-dir", type=Path,
+                    help="also time every run stored in DIR (reports written to a temp dir)")
     args = ap.parse_args(argv)
+    if args.runs_dir is not None:
+        _bench_existing(args.runs_dir, args.repeat)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         t0 = time.perf_counter()
@@ -54,12 +78,12 @@ def main(argv=None) -> int:
             n = len(obs["u"]) if obs is not None else 0
             cert = _median_s(lambda: generate.render_run(d, ["html", "pdf"], b["db"]), args.repeat)
             full = _median_s(lambda: generate.render_run(d, generate.RUN_FORMATS, b["db"]), args.repeat)
-            worst = max(worst, full)
+            worst = max(worst, full, cert)
             print(f"{data.record.dut_id:8s} {data.record.outcome.value:8s} {n:6d} {cert:13.3f} {full:16.3f}")
         bt = _median_s(lambda: generate.render_batch(b["batch_id"], b["db"], b["runs_dir"]),
                        max(1, args.repeat // 2))
         print(f"batch report (3 units, all batch formats): median {bt:.3f} s")
-        print(f"median time per unit report (worst unit, all formats): {worst:.3f} s "
+        print(f"median time per unit report (worst unit and format set): {worst:.3f} s "
               f"(goal <= {GOAL_S:.0f} s: {'met' if worst <= GOAL_S else 'NOT met'})")
     return 0
 

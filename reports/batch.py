@@ -74,6 +74,32 @@ def _spec(runs: list[RunData], name: str):
     return None, None
 
 
+def _extrinsics_table(runs: list[RunData]):
+    """Table 5 over the batch: mean of each extrinsic and error = std / |mean| x 100 %. The
+    targets do not move between units, so their spread measures the estimation accuracy."""
+    per_name: dict[str, list[float]] = {}
+    for d in runs:
+        res = d.result()
+        if res is None:
+            continue
+        for name, v, sd in an.extrinsic_rows(res):
+            if name == "B_Z_D1" and sd is None:
+                continue  # fixed by the estimator
+            per_name.setdefault(name, []).append(v)
+    if not per_name:
+        return NotRecorded("Extrinsics over the batch (as Table 5)", "no run has a result.json")
+    rows = []
+    for name, vals in per_name.items():
+        mean, sd, k = an.mean_std(vals)
+        e = an.rel_error_pct(mean, sd) if k > 1 else None
+        rows.append([name, str(k), fmt(mean, 6), fmt(sd, 3) if k > 1 else "",
+                     fmt(e, 3) if e is not None else ""])
+    return Table(["parameter", "n", "mean value", "std", "error* (%)"], rows,
+                 title="Extrinsics over the batch (as Table 5)",
+                 note="*error = standard deviation / |mean| x 100 over the units (Table 5); the "
+                      "targets stay in place between units.")
+
+
 def build_batch_document(batch_id: str, batch_row, runs: list[RunData],
                          control: dict | None = None) -> Document:
     """The batch report of ``runs`` (stored RunData, run order)."""
@@ -172,7 +198,8 @@ def build_batch_document(batch_id: str, batch_row, runs: list[RunData],
     doc.sections.append(Section("Parameter spreads", [
         Table(["parameter", "n", "mean", "std", "min", "max", "range"], srows,
               note="Over every unit of the batch with a stored result.json.") if srows else
-        NotRecorded("Parameter spreads", "no run of the batch has a result.json")]))
+        NotRecorded("Parameter spreads", "no run of the batch has a result.json"),
+        _extrinsics_table(runs)]))
 
     # control charts
     sec = Section("Control charts")

@@ -227,6 +227,12 @@ def test_batch_report_yield_failures_table4_and_csv(stored, tmp_path):
     mres = [load_record(_run_dir(stored, i)).measurement("fit_mre_px").value for i in (0, 1)]
     assert f"{np.mean(mres):.4g}" in text and f"{np.std(mres, ddof=1):.3g}" in text   # Table 4
     assert "Parameter spreads" in text and "batch mean +/- 3 sigma" in text
+    # Table 5 over the batch: the mean and relative spread of B_X_D2 over the two fitted units
+    x2 = [json.loads((_run_dir(stored, i) / "result.json").read_text())["extrinsics"]["targets"][1][0]
+          for i in (0, 1)]
+    assert "Extrinsics over the batch (as Table 5)" in text
+    assert f"{np.mean(x2):.6g}" in text
+    assert f"{100 * np.std(x2, ddof=1) / abs(np.mean(x2)):.3g}" in text
     # CSV: every stored measurement of the batch, numeric limits
     with sqlite3.connect(stored["db"]) as db:
         n_db = db.execute("SELECT count(*) FROM measurements").fetchone()[0]
