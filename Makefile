@@ -32,7 +32,8 @@ firmware:
 
 test-fw: firmware
 	@if [ -f firmware/CMakeLists.txt ]; then \
-	  cd $(FW_BUILD) && ctest --output-on-failure -j $(JOBS) ; fi
+	  cd $(FW_BUILD) && ctest --output-on-failure -j $(JOBS) && \
+	  grep -hE "bad outcomes|invariant violations" Testing/Temporary/LastTest.log || true ; fi
 
 test-py: venv firmware
 	$(VPY) -m pytest -q
