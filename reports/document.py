@@ -1,4 +1,4 @@
-"""A report as a list of sections of blocks, rendered to HTML (jinja2) and PDF (reportlab).
+"""A report as a list of sections of blocks, rendered to HTML (jinja2, ``report_template.html``) and PDF (reportlab).
 
 Unit and batch reports build the same small document model, so the HTML and the PDF of a report
 always say the same thing in the same order: a verdict banner first, then key/value tables, data
@@ -13,7 +13,9 @@ from pathlib import Path
 
 import jinja2
 
-TEMPLATES = Path(__file__).with_name("templates")
+#: the page template lives next to this module (pyproject's package-data ships ``*.html``)
+TEMPLATE_DIR = Path(__file__).parent
+TEMPLATE = "report_template.html"
 
 
 @dataclass
@@ -86,14 +88,14 @@ class Document:
     footer: str = ""
 
 
-_env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(TEMPLATES)),
+_env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(TEMPLATE_DIR)),
                           autoescape=jinja2.select_autoescape(["html"]),
                           undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True)
 
 
 def render_html(doc: Document) -> str:
     """The document as one self-contained HTML page (figures inlined as data URIs)."""
-    return _env.get_template("report.html").render(doc=doc, kind=lambda b: type(b).__name__)
+    return _env.get_template(TEMPLATE).render(doc=doc, kind=lambda b: type(b).__name__)
 
 
 def render_pdf(doc: Document) -> bytes:
