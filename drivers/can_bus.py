@@ -66,6 +66,8 @@ def open_bus(settings: CanBusSettings, *, device: str | None = None):
 
         register()
     kwargs: dict[str, Any] = dict(settings.options)
+    if settings.interface == "slcan" and settings.channel.lower().startswith(("socket://", "bufsocket://")):
+        kwargs.setdefault("sleep_after_open", 0)    # the 2 s default waits for a USB adapter's reset
     kwargs.update(interface=settings.interface, channel=settings.channel, bitrate=settings.bitrate)
     if settings.fd:
         kwargs["fd"] = True
