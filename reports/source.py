@@ -125,12 +125,27 @@ class RunData:
                 self._cache["result"] = None
         return self._cache["result"]
 
-    def table(self, name: str) -> dict[str, np.ndarray] | None:
-        """A CSV attachment as {column: array} (numbers where the column parses, else strings)."""
+    def table(self, name: str, need: tuple[str, ...] = ()) -> dict[str, np.ndarray] | None:
+        """A CSV attachment as {column: array} (numbers where the column parses, else strings).
+        None when it is not usable: missing, corrupt, without data rows or without one of the
+        numeric columns ``need`` (the reason is kept in its attachment status)."""
         if name not in self._cache:
             t = self.text(name)
             self._cache[name] = None if t is None else parse_csv_columns(t)
-        return self._cache[name]
+        tab = self._cache[name]
+        if tab is None:
+            return None
+        for c in need:
+            col = tab.get(c)
+            if col is None or col.dtype == object:
+                self.attachments[name].status = f"unusable: no numeric column {c!r}"
+                self._cache[name] = None
+                return None
+        if not tab or not len(next(iter(tab.values()))):
+            self.attachments[name].status = "no data rows"
+            self._cache[name] = None
+            return None
+        return tab
 
 
 def parse_csv_columns(text: str) -> dict[str, np.ndarray]:

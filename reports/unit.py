@@ -237,20 +237,20 @@ def _plots(data: RunData, model, ex) -> list:
     rec = data.record
     res = data.result()
     out = []
-    obs = data.table("observations")
-    hold = data.table("holdout")
+    obs = data.table("observations", ("pose", "omega_x_deg", "omega_z_deg", "target", "u", "v"))
+    hold = data.table("holdout", ("u", "v"))
     fit, fit_src = None, ""
-    stored_res = data.table("residuals")
-    if model is not None and stored_res is not None and len(stored_res.get("du_px", [])):
+    stored_res = data.table("residuals", ("target", "u", "v", "du_px", "dv_px"))
+    if model is not None and stored_res is not None:
         fit = an.stored_residuals(model, stored_res)
         fit_src = "the estimator's residuals as stored (residuals.csv)"
-    elif model is not None and ex is not None and obs is not None and len(obs.get("u", [])):
+    elif model is not None and ex is not None and obs is not None:
         fit = an.fit_residuals(model, ex, obs)
         fit_src = "recomputed: the stored control points through the stored result"
     # Fig. 11 coverage
-    if obs is not None and len(obs.get("u", [])):
+    if obs is not None:
         uv = np.stack([obs["u"], obs["v"]], -1)
-        huv = np.stack([hold["u"], hold["v"]], -1) if hold is not None and len(hold.get("u", [])) else None
+        huv = np.stack([hold["u"], hold["v"]], -1) if hold is not None else None
         blind = an.field_contour(model, an.BLIND_CENTRE_DEG) if model is not None else None
         edge = an.field_contour(model, 89.9) if model is not None else None
         w = int(res["intrinsics"]["width"]) if res else 384
@@ -294,15 +294,17 @@ def _plots(data: RunData, model, ex) -> list:
         out.append(NotRecorded("Residual vs field angle", _missing(data, "result" if res is None
                                                                   else "observations")))
     # thermal
-    th = data.table("thermal")
-    if th is not None and len(th.get("time_s", [])):
+    th = data.table("thermal", ("time_s", "target", "power_w"))
+    if th is not None:
         series = []
+        inten = th.get("intensity")
+        inten = inten if inten is not None and inten.dtype != object else None
         for t in np.unique(th["target"]):
             m = th["target"] == t
             sup = th["supply"][m][0] if "supply" in th else ""
             ch = th["channel"][m][0] if "channel" in th else ""
             series.append((f"T{int(t)} ({sup} ch {fmt(ch)})", th["time_s"][m], th["power_w"][m],
-                           th["intensity"][m] if "intensity" in th else None))
+                           inten[m] if inten is not None else None))
         st = rec.step("thermal_stability")
         stable = st.data.get("stable_after_s") if st else None
         unstable = st.data.get("unstable_heaters") if st else None
@@ -314,8 +316,8 @@ def _plots(data: RunData, model, ex) -> list:
     else:
         out.append(NotRecorded("Thermal stabilisation", _missing(data, "thermal")))
     # reference-pose drift
-    ref = data.table("reference")
-    if ref is not None and len(ref.get("drift_px", [])):
+    ref = data.table("reference", ("visit", "pose_index", "target", "drift_px"))
+    if ref is not None:
         m = rec.measurement("target_drift_px")
         out.append(Figure(plots.drift(ref["visit"], ref["pose_index"], ref["target"].astype(int),
                                       ref["drift_px"], m.high if m else None),
@@ -325,8 +327,9 @@ def _plots(data: RunData, model, ex) -> list:
     else:
         out.append(NotRecorded("Target drift at the reference pose", _missing(data, "reference")))
     # verification
-    ver = data.table("verification")
-    if ver is not None and len(ver.get("err_px", [])):
+    ver = data.table("verification", ("pose", "target", "u_meas", "v_meas", "u_unit", "v_unit",
+                                      "ang_err_arcsec"))
+    if ver is not None:
         err = np.stack([ver["u_meas"] - ver["u_unit"], ver["v_meas"] - ver["v_unit"]], -1)
         mre = an.mre_px(err)
         out.append(Figure(plots.verification(err, ver["target"].astype(int), ver["ang_err_arcsec"], mre),

@@ -400,3 +400,21 @@ def test_runs_dir_alone_finds_the_database_inside_it_as_irhs_run_does(tmp_path, 
                  "--format", "csv"]) == 0
     out = capsys.readouterr().out.split()
     assert out == [str(runs / "batches" / stored["batch_id"] / "measurements.csv")]
+
+
+def test_an_attachment_without_a_needed_column_is_not_recorded_not_a_crash(stored, tmp_path):
+    from host.station.record import sha256_file
+
+    d = tmp_path / "run"
+    shutil.copytree(_run_dir(stored, 0), d)
+    (d / "thermal.csv").write_text("time_s,target,supply,watts\n0,1,supply1,40\n")
+    (d / "reference.csv").write_text("visit,pose_index,target,u,v,drift_px\n")
+    rec = json.loads((d / "record.json").read_text())
+    for a in rec["attachments"]:        # the station's hashes of these (odd) files
+        if a["name"] in ("thermal", "reference"):
+            a["sha256"] = sha256_file(d / a["path"])
+    (d / "record.json").write_text(json.dumps(rec))
+    text = "\n".join(_text(generate.render_run(d, ["html"])["html"][0].read_text()).parts)
+    assert ("Thermal stabilisation: not recorded (attachment 'thermal' unusable: no numeric "
+            "column 'power_w')") in text
+    assert "Target drift at the reference pose: not recorded (attachment 'reference' no data rows)" in text
