@@ -101,10 +101,13 @@ def _extrinsics_table(runs: list[RunData]):
 
 
 def build_batch_document(batch_id: str, batch_row, runs: list[RunData],
-                         control: dict | None = None) -> Document:
-    """The batch report of ``runs`` (stored RunData, run order)."""
+                         control: dict | None = None,
+                         unreadable: list[tuple[str, str, str]] = ()) -> Document:
+    """The batch report of ``runs`` (stored RunData, run order). ``unreadable``: (run_id,
+    serial, reason) of the batch's runs whose run directory could not be read; they count as
+    not passed (a unit is only accepted on its stored record)."""
     control = control or {}
-    n = len(runs)
+    n = len(runs) + len(unreadable)
     passed = [d for d in runs if d.record.outcome is Outcome.PASS]
     y = 100.0 * len(passed) / n if n else float("nan")
     failed = [d for d in runs if d.record.outcome is not Outcome.PASS]
@@ -112,7 +115,10 @@ def build_batch_document(batch_id: str, batch_row, runs: list[RunData],
     for d in failed:
         lines.append(f"{d.record.dut_id}: {d.record.outcome.value if d.record.outcome else 'INCOMPLETE'}"
                      f" - {cause_lines(d.record)[0]}")
-    verdict = Verdict(f"{len(passed)}/{n} PASS", lines, css="pass" if not failed else "fail")
+    for run_id, serial, reason in unreadable:
+        lines.append(f"{serial}: record not readable (run {run_id}): {reason}")
+    verdict = Verdict(f"{len(passed)}/{n} PASS", lines,
+                      css="pass" if not failed and not unreadable else "fail")
     doc = Document(title=f"Batch report - {batch_id}",
                    subtitle=f"{n} units, station {runs[0].record.station_id if runs else '?'}",
                    verdict=verdict,

@@ -140,7 +140,12 @@ def render_batch(batch_id: str, db_path: str | Path, runs_dir: str | Path, forma
     try:
         brow = batch_row(db, batch_id)
         rows = batch_run_rows(db, batch_id)
-        runs = [load_run(resolve_run_dir(db, r["run_id"], runs_dir)) for r in rows]
+        runs, unreadable = [], []
+        for r in rows:
+            try:
+                runs.append(load_run(resolve_run_dir(db, r["run_id"], runs_dir)))
+            except InputError as exc:  # reported in the batch, not a reason to report nothing
+                unreadable.append((r["run_id"], r["serial"], str(exc)))
         meas = measurement_rows(db, [r["run_id"] for r in rows])
     finally:
         db.close()
@@ -150,7 +155,7 @@ def render_batch(batch_id: str, db_path: str | Path, runs_dir: str | Path, forma
     doc = None
     for f in formats:
         if f in ("html", "pdf") and doc is None:
-            doc = build_batch_document(batch_id, brow, runs, control_limits)
+            doc = build_batch_document(batch_id, brow, runs, control_limits, unreadable)
         if f == "html":
             written[f] = [_write(out / "batch_report.html", render_html(doc))]
         elif f == "pdf":
@@ -160,15 +165,16 @@ def render_batch(batch_id: str, db_path: str | Path, runs_dir: str | Path, forma
         elif f == "csv":
             written[f] = [_write(out / "measurements.csv", export.measurements_csv(meas))]
         elif f == "json":
-            written[f] = [_write(out / "batch.json", batch_json(batch_id, runs))]
+            written[f] = [_write(out / "batch.json", batch_json(batch_id, runs, unreadable))]
         else:
             raise InputError(f"not a batch format; choose from {','.join(BATCH_FORMATS)}",
                              field="--format", value=f)
     return written
 
 
-def batch_json(batch_id: str, runs: list[RunData]) -> str:
-    """A batch summary for the MES: per unit the verdict, cause, MREs and the record path."""
+def batch_json(batch_id: str, runs: list[RunData], unreadable=()) -> str:
+    """A batch summary for the MES: per unit the verdict, cause, MREs and the record path
+    (a run whose record could not be read: outcome null and the reason)."""
     units = []
     for d in runs:
         r = d.record
@@ -179,6 +185,9 @@ def batch_json(batch_id: str, runs: list[RunData]) -> str:
                       "cause": [] if r.outcome and r.outcome.value == "PASS" else verdict_of(r).lines,
                       "fit_mre_px": m.value if m else None, "verify_mre_px": v.value if v else None,
                       "record": str(d.run_dir / "record.json")})
+    units += [{"serial": serial, "run_id": run_id, "outcome": None, "cause": [reason],
+               "fit_mre_px": None, "verify_mre_px": None, "record": None}
+              for run_id, serial, reason in unreadable]
     n_pass = sum(1 for u in units if u["outcome"] == "PASS")
     return json.dumps({"schema": "irhs.batch_report/1", "batch_id": batch_id, "n_units": len(units),
                        "n_pass": n_pass, "yield": n_pass / len(units) if units else None,

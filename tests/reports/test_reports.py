@@ -418,3 +418,20 @@ def test_an_attachment_without_a_needed_column_is_not_recorded_not_a_crash(store
     assert ("Thermal stabilisation: not recorded (attachment 'thermal' unusable: no numeric "
             "column 'power_w')") in text
     assert "Target drift at the reference pose: not recorded (attachment 'reference' no data rows)" in text
+
+
+def test_a_batch_with_a_lost_run_directory_still_reports_and_names_it(stored, tmp_path):
+    runs = tmp_path / "runs"
+    shutil.copytree(stored["runs_dir"], runs, ignore=shutil.ignore_patterns("batches"))
+    db = tmp_path / "station.sqlite"
+    shutil.copy(stored["db"], db)
+    with sqlite3.connect(db) as c:   # the database points at the copies
+        c.execute("UPDATE runs SET run_dir = ? || '/' || run_id", (str(runs),))
+    lost = stored["run_ids"][0]
+    shutil.rmtree(runs / lost)
+    written = generate.render_batch(stored["batch_id"], db, runs, ["html", "json"])
+    v = _text(written["html"][0].read_text()).verdict
+    assert v[0] == "0/3 PASS"
+    assert any(line.startswith(f"SN1001: record not readable (run {lost})") for line in v)
+    summary = json.loads(written["json"][0].read_text())
+    assert summary["n_units"] == 3 and summary["n_pass"] == 0
