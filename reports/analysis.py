@@ -12,10 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from host.calibration.estimator import predict_uv
+from host.calibration.simulation import FIELD_MIN_DEG as BLIND_CENTRE_DEG  # the 30 deg blind centre
 from host.calibration.simulation import Observations
-
-#: the paper's blind centre (field angles below it are not imaged), degrees
-BLIND_CENTRE_DEG = 30.0
 
 
 def mre_px(err_uv: np.ndarray) -> float:
