@@ -129,7 +129,8 @@ def _header(rec: RunRecord) -> KeyValues:
              + (f"  resumed {rec.resumed}x" if rec.resumed else "")),
             ("Record schema", rec.schema_)]
     if ct:
-        rows.append(("Cycle time", ", ".join(f"{k} {fmt(v, 5)}" for k, v in ct.items()
+        names = {"virtual_s": "hardware (virtual clock = est. real cycle time)", "wall_s": "host wall"}
+        rows.append(("Cycle time", ", ".join(f"{names.get(k, k)} {fmt(v, 5)} s" for k, v in ct.items()
                                              if not k.endswith("_prev_s"))))
     return KeyValues(rows)
 
