@@ -134,6 +134,8 @@ class ModbusLink:
         from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 
         s = self.settings
+        if s.transport == "rtu":
+            register_serial_urls()
         if s.transport == "tcp":
             return ModbusTcpClient(s.host, port=s.port, timeout=s.timeout_s, retries=s.retries,
                                    reconnect_delay=0, name=self.device)
@@ -216,3 +218,11 @@ class ModbusLink:
         self._call(f"{what} (write {len(values)} registers at addr0 {addr0}, unit {unit_id})",
                    "write_registers", addr0, values, device_id=unit_id)
 
+
+def register_serial_urls() -> None:
+    """Make the station's own pyserial URL handlers (``bufsocket://``, drivers.serial_urls) usable."""
+    try:
+        from drivers.serial_urls import register
+    except ImportError:  # pragma: no cover - the handlers package is optional
+        return
+    register()

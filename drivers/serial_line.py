@@ -24,6 +24,10 @@ class LineLink:
     def open(self) -> None:
         import serial
 
+        from drivers.modbus_util import register_serial_urls
+
+        register_serial_urls()
+
         with self._lock:
             if self._port is not None:
                 return

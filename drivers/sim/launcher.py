@@ -46,11 +46,16 @@ class SimHandle:
         except KeyError:
             raise KeyError(f"no simulated device {name!r} (have: {', '.join(self.endpoints)})") from None
 
-    def driver_settings(self, name: str) -> tuple[str, str, dict]:
+    def driver_settings(self, name: str, *, buffered: bool = False) -> tuple[str, str, dict]:
         """``(role, driver, settings)`` that connect the real driver to simulated device ``name``,
         e.g. ``("table", "modbus_rtu", {"port": "socket://127.0.0.1:40123", "unit_id": 1})``;
-        pass to ``drivers.registry.create(role, driver, {**settings, **your_extras})``."""
-        ep = self.endpoint(name)
+        pass to ``drivers.registry.create(role, driver, {**settings, **your_extras})``.
+        ``buffered``: serial-style URLs as ``bufsocket://`` (drivers.serial_urls) instead of
+        pyserial's ``socket://``, whose ``in_waiting`` reports at most 1 byte and makes pymodbus'
+        RTU client poll byte by byte (about 25 ms per request instead of about 1 ms)."""
+        ep = dict(self.endpoint(name))
+        if buffered and "url" in ep:
+            ep["url"] = ep["url"].replace("socket://", "bufsocket://", 1)
         opts = next(d.options() for d in self.config.devices if d.name == name)
         kind = ep["kind"]
         if kind == "table_modbus_tcp":

@@ -137,3 +137,18 @@ def test_not_open_is_state_error(sim):
     drv = registry.create("table", "modbus_tcp", driver_settings(sim, "modbus_tcp"))
     with pytest.raises(DriverStateError, match="not open"):
         drv.status()
+
+
+def test_rtu_over_buffered_socket_url(sim, ctl):
+    from drivers import registry
+
+    role, drv, st = sim.driver_settings("table_rtu", buffered=True)
+    assert st["port"].startswith("bufsocket://")
+    with registry.create(role, drv, {**st, "timeout_s": 0.4}) as tb:
+        tb.home(5)
+        tb.move_to(12.5, -45.0)
+        assert tb.wait_in_position(5).omega_z_deg == pytest.approx(-45.0, abs=1e-4)
+        ctl.set_fault("garbage", device="table_rtu", count=1)
+        with pytest.raises(CommsError):
+            tb.status()
+        assert tb.safe_state() == []
