@@ -43,8 +43,8 @@ class CalibrationOptions:
     with ``refit_inliers``, dropped before a final plain least-squares solve.
     ``select_order``: choose N by held-out poses among ``order_candidates`` (see select_order).
     Tolerances are MINPACK's: ``gtol`` bounds the cosine between the residual vector and every
-    Jacobian column. 1e-3 is ~30x below the 1/sqrt(2n) of a random direction: it stops once the
-    remaining gain along any parameter is ~1e-6 of the cost, far below the noise, instead of
+    Jacobian column. 3e-4 is ~90x below the 1/sqrt(2n) of a random direction: it stops once the
+    remaining gain along any parameter is ~1e-7 of the cost, far below the noise, instead of
     crawling along the long, nearly flat valleys of the target distances / camera offset
     (noise-free data never meet it: they stop on ``xtol`` at machine precision)."""
 
@@ -63,7 +63,7 @@ class CalibrationOptions:
     cv_folds: int = 5
     ftol: float = 1e-12
     xtol: float = 1e-12
-    gtol: float = 1e-3
+    gtol: float = 3e-4
     max_nfev: int = 5000
 
 
@@ -120,7 +120,7 @@ class CalibrationResult:
 
 def predict_uv(intrinsics, extrinsics: Extrinsics, observations: Observations) -> np.ndarray:
     """Pixels of each observation row's target at its pose through a model (n, 2)."""
-    Xc = _points_in_camera(extrinsics, observations)
+    Xc = points_in_camera(extrinsics, observations)
     return intrinsics.project(Xc)[0]
 
 
@@ -135,8 +135,12 @@ def identifiable_parameters(n_targets: int, order: int) -> int:
     return 3 * n_targets + 3 + 3 + 2 + 2 + order - 1
 
 
-def _points_in_camera(ex: Extrinsics, obs: Observations):
+def points_in_camera(ex: Extrinsics, obs: Observations):
+    """Eq. 3 for every observation row: (n, 3) target positions in the camera frame."""
     return _points_in_camera_rpb(ex, R_P_B(obs.omega_x_deg, obs.omega_z_deg), obs.target_idx0)
+
+
+_points_in_camera = points_in_camera     # the name other areas used first
 
 
 def _points_in_camera_rpb(ex: Extrinsics, Rpb, target_idx0):

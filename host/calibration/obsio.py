@@ -200,7 +200,7 @@ def result_to_dict(result) -> dict:
     pre_i, pre_e = result.preliminary_intrinsics, result.preliminary_extrinsics
     doc = {
         "intrinsics": intr,
-        "extrinsics": _extrinsics_dict(ex),
+        "extrinsics": extrinsics_to_dict(ex),
         "std": std,
         "mre_px": float(result.mre_px),
         "n_points": int(result.n_points),
@@ -211,7 +211,7 @@ def result_to_dict(result) -> dict:
         "converged": bool(result.converged),
         "message": result.message,
         "preliminary": {"u0": pre_i.u0, "v0": pre_i.v0, "f_px": pre_i.f_px,
-                        "extrinsics": _extrinsics_dict(pre_e)},
+                        "extrinsics": extrinsics_to_dict(pre_e)},
         "outliers": [{"row": o.row, "pose": o.pose, "target": o.target,
                       "residual_px": o.residual_px} for o in result.outliers],
     }
@@ -221,10 +221,14 @@ def result_to_dict(result) -> dict:
     return doc
 
 
-def _extrinsics_dict(ex: Extrinsics) -> dict:
+def extrinsics_to_dict(ex: Extrinsics) -> dict:
+    """The RESULT.json ``extrinsics`` block of an Extrinsics."""
     return {"alpha_deg": float(ex.alpha_deg), "beta_deg": float(ex.beta_deg),
             "phi_deg": float(ex.phi_deg), "camera_xyz": [float(v) for v in ex.camera_xyz],
             "targets": np.asarray(ex.targets, float).tolist(), "offset_form": ex.offset_form}
+
+
+_extrinsics_dict = extrinsics_to_dict   # the name other areas used first
 
 
 def format_result_json(result) -> str:
