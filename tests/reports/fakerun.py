@@ -185,7 +185,7 @@ def write_batch(root: Path, units: list[tuple[str, str | None]], batch_id: str =
     """A batch of units [(serial, fault)] in ``root``: returns {"db", "runs_dir", "batch_id",
     "run_ids"}. The database is closed when this returns (reports open it read-only)."""
     loaded = load_cfg()
-    store = Store(root / "station.sqlite")
+    store = Store(root / "runs" / "station.sqlite")   # where `irhs run --runs-dir` puts it
     try:
         store.begin_batch(batch_id, loaded.config.station.station_id, "A. Tester", "calibrate",
                           loaded.sha256, len(units))
@@ -195,5 +195,5 @@ def write_batch(root: Path, units: list[tuple[str, str | None]], batch_id: str =
         store.end_batch(batch_id, n_pass)
     finally:
         store.close()
-    return {"db": root / "station.sqlite", "runs_dir": root / "runs", "batch_id": batch_id,
+    return {"db": root / "runs" / "station.sqlite", "runs_dir": root / "runs", "batch_id": batch_id,
             "run_ids": run_ids}
