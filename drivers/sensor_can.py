@@ -253,7 +253,6 @@ class CanSensor(SensorUnderTest):
         self._corrupt_frames = 0
         self._session = SESSIONS["default"]
         self._identity: SensorIdentity | None = None
-        self._last_staged: bytes | None = None
 
     # -- lifecycle -----------------------------------------------------------------------------
     def _open(self) -> None:
@@ -289,6 +288,10 @@ class CanSensor(SensorUnderTest):
             self._bus.shutdown()
             raise CommsError(f"cannot start the ISO-TP/UDS link: {exc}", device=self.name) from exc
         self._session = SESSIONS["default"]
+        try:                                 # the unit's session and the uptime baseline that
+            self._session = self.sensor_status().session    # reveals a later reboot
+        except (DriverTimeout, CommsError, ProtocolError) as exc:
+            log.info("%s: no sensor status at open: %s", self.name, exc)
 
     def _close(self) -> None:
         try:
@@ -378,7 +381,9 @@ class CanSensor(SensorUnderTest):
         import can
         from udsoncan import exceptions as ux
 
-        self._require_open()
+        if self._client is None:
+            self._require_open()
+            raise DriverStateError("the UDS link is not up", device=self.name)
         if self._bus_error is not None:
             raise CommsError(f"{what}: CAN adapter failed: {self._bus_error}", device=self.name)
         try:
@@ -433,12 +438,24 @@ class CanSensor(SensorUnderTest):
         self._reset_seen = False
         self._session = st.session
         try:
-            state = self.parameter_state()
+            state = self.store_status().parameter_state()
         except (DriverTimeout, CommsError, ProtocolError):
             state = None
         kept = f"; store after the reboot: {_describe(state)}" if state is not None else ""
         raise SensorReset(f"unit reset during {during} (uptime now {st.uptime_ms} ms, session "
                           f"{st.session_name}){kept}", during=during, state=state, device=self.name) from exc
+
+    @contextlib.contextmanager
+    def _reset_guard(self, during: str):
+        """A failed exchange (negative response or no answer) inside: SensorReset if the unit
+        rebooted, else the original error."""
+        try:
+            yield
+        except (ProtocolError, DriverTimeout) as exc:
+            if isinstance(exc, SensorReset):
+                raise
+            self._raise_if_rebooted(during, exc)
+            raise
 
     def _abort_upload(self) -> None:
         """Best effort after a failed readout: re-entering the session ends the unit's upload."""
@@ -461,7 +478,7 @@ class CanSensor(SensorUnderTest):
     def enter_session(self, session: str) -> None:
         if session not in SESSIONS:
             raise DriverStateError(f"unknown session {session!r} (known: {', '.join(SESSIONS)})", device=self.name)
-        with self._uds(f"enter {session} session") as c:
+        with self._reset_guard(f"{session} session entry"), self._uds(f"enter {session} session") as c:
             c.change_session(SESSIONS[session])
         self._session = SESSIONS[session]
 
@@ -499,12 +516,12 @@ class CanSensor(SensorUnderTest):
 
     def unlock(self) -> None:
         secret = self._secret()
-        with self._uds("SecurityAccess requestSeed") as c:
+        with self._reset_guard("unlock (requestSeed)"), self._uds("SecurityAccess requestSeed") as c:
             seed = bytes(c.request_seed(1).service_data.seed)
         if not any(seed):
             return                          # already unlocked (ISO 14229: all-zero seed)
         key = hmac.new(secret, seed, hashlib.sha256).digest()
-        with self._uds("SecurityAccess sendKey") as c:
+        with self._reset_guard("unlock (sendKey)"), self._uds("SecurityAccess sendKey") as c:
             c.send_key(2, key)
 
     def capture(self, windows: Sequence[Window] | None = None) -> Frame:
@@ -555,12 +572,8 @@ class CanSensor(SensorUnderTest):
         from udsoncan import DataFormatIdentifier, MemoryLocation
 
         loc = MemoryLocation(FRAME_BASE_ADDRESS, total, address_format=32, memorysize_format=32)
-        try:
-            with self._uds("RequestUpload") as c:
-                c.request_upload(loc, dfi=DataFormatIdentifier(0, 0))
-        except (ProtocolError, DriverTimeout) as exc:
-            self._raise_if_rebooted("frame readout (RequestUpload)", exc)
-            raise
+        with self._reset_guard("frame readout (RequestUpload)"), self._uds("RequestUpload") as c:
+            c.request_upload(loc, dfi=DataFormatIdentifier(0, 0))
         data = bytearray()
         bsc = 1
         while len(data) < total:
@@ -568,12 +581,8 @@ class CanSensor(SensorUnderTest):
             bsc = (bsc + 1) & 0xFF
         if len(data) != total:
             raise CommsError(f"frame readout: {len(data)} bytes received, {total} announced", device=self.name)
-        try:
-            with self._uds("RequestTransferExit") as c:
-                c.request_transfer_exit()
-        except (ProtocolError, DriverTimeout) as exc:
-            self._raise_if_rebooted("frame readout (RequestTransferExit)", exc)
-            raise
+        with self._reset_guard("frame readout (RequestTransferExit)"), self._uds("RequestTransferExit") as c:
+            c.request_transfer_exit()
         return bytes(data)
 
     def _transfer_block(self, bsc: int, have: int, total: int) -> bytes:
@@ -596,24 +605,17 @@ class CanSensor(SensorUnderTest):
 
     # -- parameter block -----------------------------------------------------------------------
     def read_active_block(self) -> bytes:
-        return self._read_did(DID_ACTIVE_BLOCK, "read active block")
+        with self._reset_guard("active block read"):
+            return self._read_did(DID_ACTIVE_BLOCK, "read active block")
 
     def read_staged_block(self) -> bytes:
-        try:
+        with self._reset_guard("staged block readback"):
             return self._read_did(DID_STAGED_BLOCK, "read staged block")
-        except (ProtocolError, DriverTimeout) as exc:
-            self._raise_if_rebooted("staged block readback", exc)
-            raise
 
     def write_staged_block(self, block: bytes) -> None:
         block = bytes(block)
-        try:
-            with self._uds("write staged block") as c:
-                c.write_data_by_identifier(DID_STAGED_BLOCK, block)
-        except (ProtocolError, DriverTimeout) as exc:
-            self._raise_if_rebooted("staged block write", exc)
-            raise
-        self._last_staged = block
+        with self._reset_guard("staged block write"), self._uds("write staged block") as c:
+            c.write_data_by_identifier(DID_STAGED_BLOCK, block)
 
     def store_status(self) -> StoreStatusRecord:
         return self._read_did(DID_STORE_STATUS, "read store status")
@@ -623,19 +625,15 @@ class CanSensor(SensorUnderTest):
 
     def commit_staged_block(self) -> ParameterState:
         try:
-            status = self._routine(RID_COMMIT, b"", "commit staged block")
+            with self._reset_guard("commit"):
+                self._routine(RID_COMMIT, b"", "commit staged block")
+                return self.store_status().parameter_state()
         except ProtocolError as exc:
-            if exc.code == 0x31:
-                reason = self.store_status().last_commit_result
-                raise ProtocolError(f"{exc}: the unit refused the block: {COMMIT_REASONS.get(reason, '?')} "
-                                    f"(reason 0x{reason:02X})", code=exc.code, device=self.name) from exc
-            self._raise_if_rebooted("commit", exc)
-            raise
-        except DriverTimeout as exc:
-            self._raise_if_rebooted("commit", exc)
-            raise
-        self._last_staged = None
-        return self.parameter_state()
+            if exc.code != 0x31 or isinstance(exc, SensorReset):
+                raise
+            reason = self.store_status().last_commit_result
+            raise ProtocolError(f"{exc}: the unit refused the block: {COMMIT_REASONS.get(reason, '?')} "
+                                f"(reason 0x{reason:02X})", code=exc.code, device=self.name) from exc
 
     def upload_block(self, block: bytes) -> UploadOutcome:
         """The whole upload: programming session, unlock, write, read back (must be identical),
@@ -645,31 +643,17 @@ class CanSensor(SensorUnderTest):
         new_crc = struct.unpack("<I", block[-4:])[0] if len(block) >= 4 else None
         self.sensor_status()                 # the uptime baseline that reveals a reboot
         before = self.parameter_state()
-        step = "programming session"
         try:
             self.enter_session("programming")
-            step = "unlock"
             self.unlock()
-            step = "staged block write"
             self.write_staged_block(block)
-            step = "staged block readback"
             if self.read_staged_block() != block:
                 raise CommsError("staged block readback differs from the block written", device=self.name)
-            step = "commit"
             state = self.commit_staged_block()
-            step = "active block readback"
             if self.read_active_block() != block:
                 raise CommsError("active block differs from the block committed", device=self.name)
             return UploadOutcome("new", state)
-        except (SensorReset, DriverTimeout, ProtocolError) as exc:
-            during = exc.during if isinstance(exc, SensorReset) else step
-            if not isinstance(exc, SensorReset):
-                try:
-                    self._raise_if_rebooted(step, exc)
-                except SensorReset as reset:
-                    exc = reset
-                if not isinstance(exc, SensorReset):
-                    raise
+        except SensorReset as exc:
             state = exc.state or self.parameter_state()
             self._session = SESSIONS["default"]
             if state.status is StoreStatus.UNCALIBRATED:
@@ -679,10 +663,10 @@ class CanSensor(SensorUnderTest):
             elif before.status is StoreStatus.VALID and state.active_crc32 == before.active_crc32:
                 kept = "old"
             else:
-                raise HardwareFault(f"after a reset during {during} the active block (CRC "
+                raise HardwareFault(f"after a reset during {exc.during} the active block (CRC "
                                     f"0x{state.active_crc32:08X}) is neither the old nor the new one",
                                     fault="foreign_block", device=self.name) from exc
-            return UploadOutcome(kept, state, reset_during=during)
+            return UploadOutcome(kept, state, reset_during=exc.during)
 
     # -- on-board camera model ----------------------------------------------------------------
     def cam2world(self, pixels_uv):

@@ -56,6 +56,7 @@ def sensor(sim, sctl):
     sctl.call("clear_faults")
     sim.control.clear_faults()
     sctl.call("power_cycle")
+    sim.control.advance(1.0)          # the unit has been up for a second when the tester connects
     drv = make_sensor(sim)
     with drv:
         yield drv
@@ -337,3 +338,62 @@ def test_upload_with_power_cut_during_commit(sensor, sctl, old_block, n_byte_ops
         assert out.kept == "old"
     if n_byte_ops >= 20000:
         assert out.kept == "new"
+
+
+def test_step_methods_raise_sensor_reset(sensor, sctl):
+    """The station runs the upload step by step: each step reports a reboot as SensorReset."""
+    sctl.call("set_fault", fault={"kind": "reset", "sid": 0x10})
+    with pytest.raises(SensorReset, match="programming session entry") as e:
+        sensor.enter_session("programming")
+    assert e.value.state is not None and e.value.fault == "sensor_reset"
+    sensor.enter_session("programming")
+    sctl.call("set_fault", fault={"kind": "reset", "sid": 0x27, "skip": 1})
+    with pytest.raises(SensorReset, match="sendKey"):
+        sensor.unlock()
+    assert sensor.session() == "default"
+
+
+def test_store_status_frame_follows_the_commit(sensor):
+    block = block_for(SERIAL, "run-frame", u0=193.0)
+    state = committed(sensor, block)
+    deadline = time.monotonic() + 3.0
+    while time.monotonic() < deadline:
+        frame = sensor.status()["store_status"]
+        if frame.get("ActiveCrc32") == crc_of(block):
+            break
+        time.sleep(0.05)
+    assert frame["ActiveCrc32"] == crc_of(block) and frame["ActiveSequence"] == state.active_sequence
+    hb = sensor.wait_heartbeat(2.0)
+    assert hb["Calibrated"] == 1 and hb["ActiveSlot"] == {"A": 1, "B": 2}[state.active_slot]
+
+
+def test_calls_before_open_are_refused(sim):
+    from drivers.errors import DriverStateError
+
+    drv = make_sensor(sim)
+    with pytest.raises(DriverStateError):
+        drv.identify()
+
+
+def test_can_fd_with_data_phase(tmp_path):
+    """CAN FD (64-byte frames, 2 Mbit/s data phase): the same driver, configured for FD, and the
+    bus time on the simulator's clock is the FD time."""
+    dev = {"kind": "sensor_slcan", "name": "fd", "serial": "IRHS-FD-01", "fd": True,
+           "data_bitrate": 2_000_000, "heartbeat": False}
+    with start_simulators({"time_scale": 0, "devices": [dev]}) as fd_sim:
+        ep = fd_sim.endpoint("fd")
+        ctl = ControlClient(ep["host"], ep["control_port"])
+        settings = {"interface": "slcan", "channel": ep["url"], "fd": True, "data_bitrate": 2_000_000,
+                    "key_source": "demo", "p2_timeout_s": 2.0}
+        with registry.create("sensor", "uds_can", settings) as drv:
+            assert drv.identify().serial == "IRHS-FD-01"
+            before = ctl.call("state")["stats"]
+            fr = drv.capture([Window(0, 0, 64, 48)])
+            after = ctl.call("state")["stats"]
+        ctl.close()
+    assert fr.window_pixels[0].shape == (48, 64)
+    frames = after["frames_tx"] - before["frames_tx"]
+    assert frames < 6144 / 60 + 10                  # ~62 payload bytes per FD frame, not 7
+    from drivers.can_bus import frame_time_s
+    t_fd = frame_time_s(64, 1_000_000, fd=True, data_bitrate=2_000_000)
+    assert after["bus_time_s"] - before["bus_time_s"] < (frames + 10) * t_fd
