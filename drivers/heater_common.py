@@ -20,6 +20,15 @@ class SupplyLimitSettings(BaseModel):
     current_max_a: float = Field(5.0, gt=0)
 
 
+def check_one_transport(host, tcp_port, serial, *, tcp_names: str, serial_name: str) -> None:
+    """Settings validators: exactly one of TCP (host and port both) or a serial port / URL."""
+    tcp = host is not None or tcp_port is not None
+    if tcp == (serial is not None):
+        raise ValueError(f"give either {tcp_names} (TCP) or {serial_name}, not both or neither")
+    if tcp and (host is None or tcp_port is None):
+        raise ValueError(f"TCP needs both {tcp_names}")
+
+
 class HeaterBase(HeaterSupply):
     def __init__(self, settings):
         super().__init__()

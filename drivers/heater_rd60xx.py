@@ -9,7 +9,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from drivers.errors import ProtocolError
-from drivers.heater_common import HeaterBase, SupplyLimitSettings
+from drivers.heater_common import HeaterBase, SupplyLimitSettings, check_one_transport
 from drivers.interfaces import ChannelReading
 from drivers.modbus_util import ModbusLink, ModbusLinkSettings, Rd60xxMap
 
@@ -27,11 +27,8 @@ class Rd60xxUnit(BaseModel):
 
     @model_validator(mode="after")
     def _one_transport(self):
-        tcp = self.host is not None or self.tcp_port is not None
-        if tcp == (self.port is not None):
-            raise ValueError("give either port (RTU) or host and tcp_port (Modbus TCP)")
-        if tcp and (self.host is None or self.tcp_port is None):
-            raise ValueError("Modbus TCP needs both host and tcp_port")
+        check_one_transport(self.host, self.tcp_port, self.port, tcp_names="host and tcp_port",
+                            serial_name="port (RTU)")
         return self
 
 

@@ -10,7 +10,7 @@ import re
 from pydantic import Field, model_validator
 
 from drivers.errors import CommsError, ProtocolError
-from drivers.heater_common import HeaterBase, SupplyLimitSettings
+from drivers.heater_common import HeaterBase, SupplyLimitSettings, check_one_transport
 from drivers.interfaces import ChannelReading
 from drivers.serial_line import LineLink
 
@@ -28,11 +28,8 @@ class ScpiSupplySettings(SupplyLimitSettings):
 
     @model_validator(mode="after")
     def _one_transport(self):
-        tcp = self.host is not None or self.port is not None
-        if tcp == (self.serial_port is not None):
-            raise ValueError("give either host and port (TCP) or serial_port, not both or neither")
-        if tcp and (self.host is None or self.port is None):
-            raise ValueError("TCP needs both host and port")
+        check_one_transport(self.host, self.port, self.serial_port, tcp_names="host and port",
+                            serial_name="serial_port")
         return self
 
     def url(self) -> str:

@@ -22,6 +22,38 @@ import socket
 from pydantic import ValidationError
 
 
+async def serve_json_lines(reader, writer, dispatch, *, after=None) -> None:
+    """Serve one JSON-lines connection: each request line -> ``await dispatch(req)`` (or a plain
+    return value) -> ``{"ok": true, "result": ...}``; a ValidationError, ValueError, KeyError or
+    TypeError -> ``{"ok": false, "error": ...}``. ``after(req, reply)`` runs once the reply is sent.
+    Any control channel of a simulated device can use it."""
+    import inspect
+
+    try:
+        while raw := await reader.readline():
+            req = {}
+            try:
+                req = json.loads(raw)
+                if not isinstance(req, dict):
+                    raise TypeError("a request is a JSON object {\"op\": ...}")
+                result = dispatch(req)
+                if inspect.isawaitable(result):
+                    result = await result
+                reply = {"ok": True, "result": result}
+            except ValidationError as exc:
+                reply = {"ok": False, "error": f"bad fault: {exc.errors()[0]['msg']}"}
+            except (ValueError, KeyError, TypeError) as exc:
+                reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
+            writer.write((json.dumps(reply) + "\n").encode())
+            await writer.drain()
+            if after is not None:
+                after(req, reply)
+    except ConnectionError:
+        pass
+    finally:
+        writer.close()
+
+
 class ControlServer:
     def __init__(self, world, endpoints: dict, on_shutdown):
         self.world = world
@@ -39,24 +71,11 @@ class ControlServer:
             self._server = None
 
     async def _serve(self, reader, writer):
-        try:
-            while raw := await reader.readline():
-                try:
-                    req = json.loads(raw)
-                    result = await self._dispatch(req)
-                    reply = {"ok": True, "result": result}
-                except ValidationError as exc:
-                    reply = {"ok": False, "error": f"bad fault: {exc.errors()[0]['msg']}"}
-                except (ValueError, KeyError, TypeError) as exc:
-                    reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
-                writer.write((json.dumps(reply) + "\n").encode())
-                await writer.drain()
-                if reply.get("ok") and req.get("op") == "shutdown":
-                    self.on_shutdown()
-        except ConnectionError:
-            pass
-        finally:
-            writer.close()
+        await serve_json_lines(reader, writer, self._dispatch, after=self._after)
+
+    def _after(self, req: dict, reply: dict) -> None:
+        if reply.get("ok") and req.get("op") == "shutdown":
+            self.on_shutdown()
 
     async def _dispatch(self, req: dict):
         op = req.get("op")

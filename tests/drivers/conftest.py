@@ -35,17 +35,19 @@ def ctl(sim):
     sim.control.clear_faults()
 
 
+def _open_driver(request, sim, role):
+    drv = registry.create(role, request.param, driver_settings(sim, request.param))
+    drv.sim_name = SIM_NAME[request.param]
+    return drv
+
+
 @pytest.fixture(params=TABLE_DRIVERS)
 def table(request, sim, ctl):
-    drv = registry.create("table", request.param, driver_settings(sim, request.param))
-    drv.sim_name = SIM_NAME[request.param]
-    with drv:
+    with _open_driver(request, sim, "table") as drv:
         yield drv
 
 
 @pytest.fixture(params=SUPPLY_DRIVERS)
 def supply(request, sim, ctl):
-    drv = registry.create("heater", request.param, driver_settings(sim, request.param))
-    drv.sim_name = SIM_NAME[request.param]
-    with drv:
+    with _open_driver(request, sim, "heater") as drv:
         yield drv
