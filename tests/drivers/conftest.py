@@ -12,7 +12,7 @@ TABLE_DRIVERS = ("modbus_tcp", "modbus_rtu", "ascii")
 SUPPLY_DRIVERS = ("scpi", "rd60xx")
 SIM_NAME = {"modbus_tcp": "table_tcp", "modbus_rtu": "table_rtu", "ascii": "table_ascii",
             "scpi": "supply_scpi", "rd60xx": "supply_rd60xx"}
-TIMEOUT_S = 0.4
+TIMEOUT_S = 0.3
 
 
 def driver_settings(sim, driver: str, **extra) -> dict:

@@ -160,3 +160,25 @@ def test_irhs_sim_bad_config_exit_2(tmp_path):
                        capture_output=True, text=True, cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT), timeout=30)
     assert r.returncode == 2 and "simulator.devices" in r.stderr and "table_tcpx" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_rd60xx_over_modbus_tcp_gateway_single_unit():
+    from drivers import registry
+    from drivers.errors import ProtocolError
+
+    cfg = {"devices": [{"kind": "supply_rd60xx", "name": "r", "framer": "socket", "units": {5: 2}}]}
+    with start_simulators(cfg) as sim:
+        role, drv, st = sim.driver_settings("r")
+        assert st["units"] == [{"channel": 2, "unit_id": 5, "host": "127.0.0.1", "tcp_port": sim.endpoint("r")["port"]}]
+        with registry.create(role, drv, {**st, "timeout_s": 0.5}) as s:
+            assert s.channels == (2,)
+            s.set_protection(2, 30.0, 3.0)
+            s.set_output(2, 12.0, 3.0)
+            s.output_on(2)
+            assert s.read(2).power_w == pytest.approx(12.0, abs=0.05)      # 12 V on 12 ohm
+            assert sim.control.state()["heaters"]["2"]["output_on"]
+            assert s.safe_state() == []
+        wrong = registry.create(role, drv, {"units": [{"channel": 1, "unit_id": 9, "host": "127.0.0.1",
+                                                       "tcp_port": sim.endpoint("r")["port"]}], "timeout_s": 0.5})
+        with pytest.raises(ProtocolError):     # no unit 9 on that gateway
+            wrong.open()
