@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Literal, Sequence
 
 import numpy as np
+import udsoncan
 from pydantic import Field
 
 from drivers.can_bus import CanBusSettings, open_bus
@@ -159,40 +160,48 @@ class SensorInfo:
     FORMAT = struct.Struct("<HHHHH")
 
 
-def _codecs():
-    import udsoncan
+class TextDidCodec(udsoncan.DidCodec):
+    """A 16-byte NUL-padded ASCII DID (serial 0xF18C, software version 0xF195)."""
 
-    class Text16(udsoncan.DidCodec):
-        def decode(self, payload):
-            return bytes(payload).split(b"\0", 1)[0].decode("ascii", "replace")
+    def decode(self, payload):
+        return bytes(payload).split(b"\0", 1)[0].decode("ascii", "replace")
 
-        def __len__(self):
-            return 16
+    def __len__(self):
+        return 16
 
-    class Raw(udsoncan.DidCodec):
-        def encode(self, value):
-            return bytes(value)
 
-        def decode(self, payload):
-            return bytes(payload)
+class RawDidCodec(udsoncan.DidCodec):
+    """A variable-length DID read or written as raw bytes (the parameter blocks 0xFD00/0xFD01)."""
 
-        def __len__(self):
-            raise udsoncan.DidCodec.ReadAllRemainingData
+    def encode(self, value):
+        return bytes(value)
 
-    class Record(udsoncan.DidCodec):
-        def __init__(self, cls):
-            super().__init__()
-            self.cls = cls
+    def decode(self, payload):
+        return bytes(payload)
 
-        def decode(self, payload):
-            return self.cls(*self.cls.FORMAT.unpack(bytes(payload)))
+    def __len__(self):
+        raise udsoncan.DidCodec.ReadAllRemainingData
 
-        def __len__(self):
-            return self.cls.FORMAT.size
 
-    return {DID_SERIAL: Text16(), DID_SW_VERSION: Text16(), DID_ACTIVE_BLOCK: Raw(),
-            DID_STAGED_BLOCK: Raw(), DID_STORE_STATUS: Record(StoreStatusRecord),
-            DID_SENSOR_STATUS: Record(SensorStatusRecord), DID_SENSOR_INFO: Record(SensorInfo)}
+class RecordDidCodec(udsoncan.DidCodec):
+    """A fixed-layout DID decoded into a record class with a ``FORMAT`` struct."""
+
+    def __init__(self, cls):
+        super().__init__()
+        self.cls = cls
+
+    def decode(self, payload):
+        return self.cls(*self.cls.FORMAT.unpack(bytes(payload)))
+
+    def __len__(self):
+        return self.cls.FORMAT.size
+
+
+def did_codecs() -> dict:
+    """udsoncan ``data_identifiers`` of the firmware's DIDs."""
+    return {DID_SERIAL: TextDidCodec(), DID_SW_VERSION: TextDidCodec(), DID_ACTIVE_BLOCK: RawDidCodec(),
+            DID_STAGED_BLOCK: RawDidCodec(), DID_STORE_STATUS: RecordDidCodec(StoreStatusRecord),
+            DID_SENSOR_STATUS: RecordDidCodec(SensorStatusRecord), DID_SENSOR_INFO: RecordDidCodec(SensorInfo)}
 
 
 @dataclass(frozen=True)
@@ -279,7 +288,7 @@ class CanSensor(SensorUnderTest):
         cfg = {"exception_on_negative_response": True, "exception_on_invalid_response": True,
                "exception_on_unexpected_response": True, "use_server_timing": False,
                "p2_timeout": s.p2_timeout_s, "p2_star_timeout": s.request_timeout_s,
-               "request_timeout": s.request_timeout_s, "data_identifiers": _codecs(),
+               "request_timeout": s.request_timeout_s, "data_identifiers": did_codecs(),
                "server_address_format": 32, "server_memorysize_format": 32}
         self._client = Client(conn, config=cfg)
         try:

@@ -51,9 +51,10 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from drivers.can_bus import frame_time_s
+from drivers.sim.control import ControlServer
 from drivers.sim.slcan import OK, SlcanAdapterState, SlcanFrame, SlcanLineError, parse_frame
 
 log = logging.getLogger(__name__)
@@ -518,22 +519,24 @@ class SensorSlcanDevice:
     async def start(self) -> dict:
         host = self.world.cfg.host
         self._server = await asyncio.start_server(self._serve, host, 0)
-        self._control = await asyncio.start_server(self._serve_control, host, 0)
+        self._control = _SensorControl(self)
+        control_ep = await self._control.start()
         port = self._server.sockets[0].getsockname()[1]
         if self.opt.heartbeat:
             self._tasks.append(asyncio.get_running_loop().create_task(self._periodic()))
         return {"host": host, "port": port, "url": f"bufsocket://{host}:{port}",
                 "socket_url": f"socket://{host}:{port}",
-                "control_port": self._control.sockets[0].getsockname()[1], "serial": self.opt.serial,
+                "control_port": control_ep["port"], "serial": self.opt.serial,
                 "truth_path": self.opt.truth_path, "bitrate": self.opt.bitrate, "fd": self.opt.fd,
                 "data_bitrate": self.opt.data_bitrate}
 
     async def stop(self) -> None:
         for t in self._tasks:
             t.cancel()
-        for srv in (self._server, self._control):
-            if srv is not None:
-                srv.close()
+        if self._server is not None:
+            self._server.close()
+        if self._control is not None:
+            await self._control.stop()
         for c in list(self._conns):
             c.closed = True
             c.writer.close()
@@ -563,23 +566,6 @@ class SensorSlcanDevice:
                 except (ConnectionError, RuntimeError):
                     pass
 
-    async def _serve_control(self, reader, writer) -> None:
-        try:
-            while raw := await reader.readline():
-                try:
-                    req = json.loads(raw)
-                    reply = {"ok": True, "result": self._control_op(req)}
-                except ValidationError as exc:
-                    reply = {"ok": False, "error": f"bad fault: {exc.errors()[0]['msg']}"}
-                except (ValueError, KeyError, TypeError) as exc:
-                    reply = {"ok": False, "error": f"{type(exc).__name__}: {exc}"}
-                writer.write((json.dumps(reply) + "\n").encode())
-                await writer.drain()
-        except ConnectionError:
-            pass
-        finally:
-            writer.close()
-
     def _control_op(self, req: dict):
         op, s = req.get("op"), self.sensor
         if op == "ping":
@@ -605,6 +591,17 @@ class SensorSlcanDevice:
             s.clear_faults()
             return None
         raise ValueError(f"unknown op {op!r}")
+
+
+class _SensorControl(ControlServer):
+    """The device's own control port: the host's JSON-lines protocol with the sensor's ops."""
+
+    def __init__(self, device: SensorSlcanDevice):
+        super().__init__(device.world, {}, lambda: None)
+        self.device = device
+
+    async def _dispatch(self, req: dict):
+        return self.device._control_op(req)
 
 
 def create_device(world, dev) -> SensorSlcanDevice:

@@ -397,3 +397,12 @@ def test_can_fd_with_data_phase(tmp_path):
     from drivers.can_bus import frame_time_s
     t_fd = frame_time_s(64, 1_000_000, fd=True, data_bitrate=2_000_000)
     assert after["bus_time_s"] - before["bus_time_s"] < (frames + 10) * t_fd
+
+
+def test_session_timeout_while_the_table_moves(sensor, sim):
+    """S3: the unit drops to the default session after 5 s without a request (virtual time, e.g.
+    a long table move); the next capture re-enters the session instead of failing."""
+    assert sensor.capture([Window(0, 0, 8, 8)]).window_pixels[0].shape == (8, 8)
+    sim.control.advance(6.0)
+    assert sensor.capture([Window(0, 0, 8, 8)]).window_pixels[0].shape == (8, 8)
+    assert sensor.session() == "extended"
