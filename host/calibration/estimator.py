@@ -91,7 +91,9 @@ class CalibrationResult:
     """What the estimator produced. ``residuals_px`` (n, 2) = model - measured for every input row
     (outliers included); ``inliers`` marks the rows used in the final solve; ``std`` the standard
     deviations from the covariance s^2 (J^T J)^-1 at the solution, by parameter name (degrees for
-    angles; ``targets``/``camera_xyz`` as arrays, 0 for the fixed B_Z_D1)."""
+    angles; ``targets``/``camera_xyz`` as arrays, 0 for the fixed B_Z_D1). ``warnings`` flags
+    extrinsics that the cost's flat valleys carried to implausible places (see
+    :func:`geometry_warnings`): the image-space fit is still valid, the geometry is not."""
 
     intrinsics: ScaramuzzaModel
     extrinsics: Extrinsics
@@ -110,6 +112,7 @@ class CalibrationResult:
     message: str
     outliers: list = field(default_factory=list)
     order_selection: OrderSelection | None = None
+    warnings: list = field(default_factory=list)
 
     def predict(self, observations: Observations, preliminary: bool = False) -> np.ndarray:
         """Model pixels (n, 2) at the poses/targets of ``observations`` (NaN where not imaged)."""
@@ -394,6 +397,27 @@ def _std(prob: _Problem, x, r, J):
     return out
 
 
+def geometry_warnings(ex: Extrinsics, fixed_z1: float) -> list:
+    """Plausibility of estimated extrinsics: targets that shrank towards the rotation centre,
+    a camera offset comparable to the target distances, or a mount tilted by more than 30 deg
+    from the guess' frame correspondence (alpha, beta near 0)."""
+    out = []
+    dist = np.linalg.norm(np.asarray(ex.targets, float), axis=1)
+    for j, d in enumerate(dist):
+        if d < 0.1 * abs(fixed_z1):
+            out.append(f"target {j + 1} estimated {d:.3g} from the rotation centre (weakly "
+                       f"determined target distance)")
+    t = float(np.linalg.norm(ex.camera_xyz))
+    if t > 0.5 * float(dist.max()):
+        out.append(f"camera offset {t:.3g} is comparable to the target distances "
+                   f"({dist.max():.3g}): implausible geometry")
+    for name in ("alpha_deg", "beta_deg"):
+        v = float(getattr(ex, name))
+        if abs(v) > 30.0:
+            out.append(f"{name} = {v:.1f} deg: mount tilt far from the expected frames")
+    return out
+
+
 def _robust_outliers(res_px: np.ndarray, threshold_sigma: float):
     comp = res_px.ravel()
     sigma = 1.4826 * np.median(np.abs(comp - np.median(comp)))
@@ -492,7 +516,7 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
         std=std, mre_px=mre, n_points=int(inliers.sum()), residuals_px=all_res, inliers=inliers,
         cost_history=hist1 + hist3, cost_history_step1=hist1, cost_history_step3=hist3,
         converged=converged, iterations=int(iterations), message=message, outliers=outliers,
-        order_selection=selection)
+        order_selection=selection, warnings=geometry_warnings(ex3, opt.fixed_z1))
 
 
 def select_order(observations: Observations, guess: CalibrationGuess | None = None,

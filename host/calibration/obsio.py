@@ -212,6 +212,7 @@ def result_to_dict(result) -> dict:
         "message": result.message,
         "preliminary": {"u0": pre_i.u0, "v0": pre_i.v0, "f_px": pre_i.f_px,
                         "extrinsics": extrinsics_to_dict(pre_e)},
+        "warnings": list(result.warnings),
         "outliers": [{"row": o.row, "pose": o.pose, "target": o.target,
                       "residual_px": o.residual_px} for o in result.outliers],
     }

@@ -71,6 +71,8 @@ def run(args) -> int:
     print(f"{status}: MRE {result.mre_px:.4f} px over {result.n_points} points, "
           f"{result.iterations} iterations, N={result.intrinsics.order}"
           + (f", {len(result.outliers)} outliers" if args.robust else "") + f"; wrote {out}")
+    for w in result.warnings:
+        print(f"irhs calibrate: warning: {w}", file=sys.stderr)
     if not result.converged:
         print(f"irhs calibrate: the solve did not converge ({result.message}); "
               f"{out} holds the last estimate", file=sys.stderr)

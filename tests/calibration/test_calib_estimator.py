@@ -166,3 +166,19 @@ def test_not_converging_is_reported_not_raised():
     res = calibrate(noisy, options=CalibrationOptions(max_nfev=3))
     assert not res.converged
     assert np.isfinite(res.mre_px)
+
+
+def test_geometry_warnings_flag_collapsed_or_far_geometry():
+    from host.calibration.estimator import geometry_warnings
+
+    assert geometry_warnings(TABLE2_TRUE_EXTRINSICS, 10.0) == []
+    collapsed = replace(TABLE2_TRUE_EXTRINSICS, targets=np.array([[1, 1, 10.0], [0, 0, 1e-9],
+                                                                   [0, 0, 1e-9]]),
+                        camera_xyz=np.array([1e-10, 0, 0]))
+    w = geometry_warnings(collapsed, 10.0)
+    assert len(w) == 2 and "target 2" in w[0] and "target 3" in w[1]
+    far = replace(TABLE2_TRUE_EXTRINSICS, camera_xyz=np.array([-5.0, 49.0, 47.0]), alpha_deg=-75.0)
+    w = geometry_warnings(far, 10.0)
+    assert any("camera offset" in x for x in w) and any("alpha_deg" in x for x in w)
+    _, clean = simulate(0.0, 0)
+    assert calibrate(clean).warnings == []
