@@ -31,7 +31,10 @@ GUESS_KEYS = ("targets", "camera_xyz", "alpha_deg", "beta_deg", "phi_deg", "u0",
 def parse_numeric_csv(text: str, path, columns, int_columns=()) -> tuple[dict, list]:
     """Parse a CSV whose header must hold exactly ``columns`` (any order) and whose values are
     finite numbers. Returns ({column: np.ndarray}, [file line number of each row])."""
-    rows = list(csv.reader(io.StringIO(text)))
+    try:
+        rows = list(csv.reader(io.StringIO(text)))
+    except csv.Error as exc:
+        raise InputError(f"not a CSV file: {exc}", path=path) from exc
     lines = [i + 1 for i, r in enumerate(rows) if any(c.strip() for c in r)]
     rows = [r for r in rows if any(c.strip() for c in r)]
     if not rows:
@@ -262,6 +265,14 @@ def parse_result_json(text: str, path="RESULT.json") -> tuple[ScaramuzzaModel, E
     ex = None
     e = d.get("extrinsics")
     if isinstance(e, dict):
+        for k in ("targets", "camera_xyz", "alpha_deg", "beta_deg", "phi_deg"):
+            if k not in e:
+                raise InputError("missing key", path=path, field=f"extrinsics.{k}")
+        if not isinstance(e["targets"], list) or not e["targets"]:
+            raise InputError("must be a list of [x, y, z]", path=path, field="extrinsics.targets")
+        if e.get("offset_form", "printed") not in ("printed", "correct"):
+            raise InputError("must be 'printed' or 'correct'", path=path,
+                             field="extrinsics.offset_form", value=e.get("offset_form"))
         ex = Extrinsics(np.stack([_vector(t, 3, path, "extrinsics.targets") for t in e["targets"]]),
                         _vector(e["camera_xyz"], 3, path, "extrinsics.camera_xyz"),
                         _number(e["alpha_deg"], path, "extrinsics.alpha_deg"),

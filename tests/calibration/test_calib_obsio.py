@@ -87,6 +87,19 @@ def test_result_json_errors():
                           '"width": 10, "height": 10}}', "r.json")
 
 
+def test_result_json_extrinsics_errors():
+    base = ('{"intrinsics": {"u0": 1, "v0": 1, "k": 1, "s": 0, "a0": 100, "a2": 0, '
+            '"width": 10, "height": 10}, "extrinsics": %s}')
+    with pytest.raises(InputError, match=r"field 'extrinsics.targets'.*missing key"):
+        parse_result_json(base % '{"camera_xyz": [0, 0, 1]}', "r.json")
+    with pytest.raises(InputError, match=r"field 'extrinsics.offset_form'"):
+        parse_result_json(base % ('{"targets": [[0, 0, 10]], "camera_xyz": [0, 0, 1], '
+                                  '"alpha_deg": 0, "beta_deg": 0, "phi_deg": 180, '
+                                  '"offset_form": "sideways"}'), "r.json")
+    model, ex = parse_result_json(base % '"none"', "r.json")
+    assert ex is None and model.order == 2
+
+
 def test_ocam_txt_errors():
     good = ("5 -7.4e+02 0 8.8e-04 -1.0e-06 9.4e-10\n13 1 2 3 4 5 6 7 8 9 10 11 12 13\n"
             "630.1 958.3\n0.99 -0.01 0.01\n1208 1920\n")
