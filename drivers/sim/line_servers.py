@@ -13,7 +13,7 @@ from __future__ import annotations
 import asyncio
 import re
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict
 
 from drivers.modbus_util import TableMap
 

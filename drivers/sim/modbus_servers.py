@@ -16,7 +16,6 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from drivers.modbus_util import Rd60xxMap, TableMap, int32_to_regs, regs_to_int32
-from drivers.sim.motion import FAULT_FOLLOWING, FAULT_LIMIT_NEG, FAULT_LIMIT_POS, FAULT_STALL  # noqa: F401
 
 # pymodbus logs every injected fault (exception replies, bad frames) at warning/error level
 logging.getLogger("pymodbus").setLevel(logging.CRITICAL)

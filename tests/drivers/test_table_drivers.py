@@ -152,3 +152,23 @@ def test_rtu_over_buffered_socket_url(sim, ctl):
         with pytest.raises(CommsError):
             tb.status()
         assert tb.safe_state() == []
+
+
+@pytest.mark.parametrize("driver", ["modbus_tcp", "modbus_rtu", "ascii"])
+def test_real_limit_switch_when_software_range_is_wider(sim, ctl, driver):
+    from drivers import registry
+    from tests.drivers.conftest import driver_settings
+
+    st = driver_settings(sim, driver, omega_x_range_deg=(-20.0, 120.0))
+    with registry.create("table", driver, st) as tb:
+        tb.home(5)
+        tb.move_to(110.0, 0.0)                   # the simulated X switch sits at +100 deg
+        with pytest.raises(HardwareFault, match="limit_pos_x") as err:
+            tb.wait_in_position(5)
+        assert "omega_x=100.0000" in str(err.value)
+        assert tb.safe_state() == []
+        x = _world_axes(ctl)["x"]
+        assert not x["moving"] and x["encoder_deg"] == pytest.approx(100.0, abs=1e-4)
+        tb.reset_faults()
+        tb.move_to(90.0, 0.0)                    # back off the switch
+        assert tb.wait_in_position(5).omega_x_deg == pytest.approx(90.0, abs=1e-4)
