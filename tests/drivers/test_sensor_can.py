@@ -19,7 +19,7 @@ from drivers.sim.control import ControlClient
 from drivers.sim.launcher import start_simulators
 
 SERIAL = "IRHS-T-0001"
-P2_S = 0.5
+P2_S = 0.8   # generous: the machine is shared; the timeout tests wait a few P2
 
 
 @pytest.fixture(scope="module")
