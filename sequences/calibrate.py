@@ -60,9 +60,14 @@ def _survey_and_reference(ctx):
 
 
 def step_thermal(ctx):
-    _, ref_pose = _survey_and_reference(ctx)
-    found = common.thermal_stability(ctx, ref_pose, guess_model(ctx.cfg))
+    survey, ref_pose = _survey_and_reference(ctx)
+    cands = [ref_pose] + [(p.omega_x_deg, p.omega_z_deg) for p in survey
+                          if (p.omega_x_deg, p.omega_z_deg) != tuple(ref_pose)]
+    if ctx.cfg.pose_plan.reference.omega_x_deg is not None:
+        cands = [ref_pose]          # configured explicitly: that pose only
+    found, ref_pose = common.thermal_stability(ctx, cands, guess_model(ctx.cfg))
     ctx.state["ref_spots"] = found
+    ctx.state["ref_pose"] = ref_pose
     ctx.step.data["reference_pose"] = list(ref_pose)
 
 
@@ -105,7 +110,8 @@ class _Sweep:
         elif np.isfinite(res.mre_px) and res.mre_px < 5.0:
             self.model = model_of_result(res.preliminary_intrinsics, res.preliminary_extrinsics,
                                          f"prelim@{n}")
-        self.refit_at = n + self.cfg.estimator.refit_every_points
+        # refit often while the model is young (x1.5 points), then every refit_every_points
+        self.refit_at = min(n + self.cfg.estimator.refit_every_points, int(n * 1.5) + 1)
         self.ctx.emit("info", f"rough model {self.model.source}: fit MRE {res.mre_px:.3f} px")
 
     # -- one pose
@@ -201,8 +207,9 @@ def step_sweep(ctx):
     while i < len(todo):
         pose = todo[i]
         status = table.wait_in_position(move_t)
-        if pose.index in survey_idx:
-            # survey: wide windows around the guessed spots, a full frame if one is missed
+        if pose.index in survey_idx or sw.model.source == "guess":
+            # survey (or no fitted model yet): wide windows around the predicted spots, read and
+            # detected before moving on; a full frame if one is missed
             frame, res, mode = _survey_capture(ctx, sw, pose)
             sw.commit(pose, status, frame, res, mode)
             sw.since_ref += 1

@@ -158,29 +158,48 @@ def step_heaters_off(ctx):
         raise SafetyError("heaters off not confirmed: " + "; ".join(problems))
 
 
-def thermal_stability(ctx, ref_pose, model: RoughModel):
+def thermal_stability(ctx, ref_candidates, model: RoughModel):
     """Wait until every heater's power and every spot's intensity is steady over the window.
 
     Samples every ``thermal.sample_period_s`` (station clock): each channel's V, I, P and the
     spot sums at the reference pose (windows around the predicted spots, recentred on the spots
     once found). Stable: over the last ``window_s``, (max - min) / mean <= the relative limits
-    for every heater and every spot. Timeout -> FAIL naming the heater(s) that did not settle.
-    Returns the reference detections {target: (u, v)} of the last sample."""
+    for every heater and every spot. The reference pose is the first of ``ref_candidates`` where
+    every spot is found within ``window_s`` (the unit's mount differs from the guess: a spot may
+    sit on an edge). Timeout -> FAIL naming the heater(s) that did not settle.
+    Returns (reference detections {target: (u, v)}, the reference pose)."""
     th = ctx.cfg.thermal
     W, H = ctx.cfg.guess.width, ctx.cfg.guess.height
-    table, sensor = ctx.hw.table, ctx.hw.sensor
-    table.move_to(ref_pose[0], ref_pose[1])
-    table.wait_in_position(ctx.cfg.safety.move_timeout_s)
-    uv0, th0 = model.predict(ref_pose[0], ref_pose[1])
-    vis0 = visible(uv0, th0, W, H, margin_deg=3.0, margin_px=6.0)
+    table = ctx.hw.table
+    targets = [t.target for t in ctx.cfg.targets]
+    n_needed = int(np.ceil(th.window_s / th.sample_period_s)) + 1
+    t0 = ctx.clock.now_s()
+    ci = -1
+    rows = []
+
+    def next_pose():
+        nonlocal ci
+        ci += 1
+        pose = tuple(ref_candidates[ci])
+        table.move_to(*pose)
+        table.wait_in_position(ctx.cfg.safety.move_timeout_s)
+        uv, th_deg = model.predict(*pose)
+        ctx.emit("info", f"thermal: watching the spots at the reference pose {pose}")
+        return pose, uv, visible(uv, th_deg, W, H, margin_deg=3.0, margin_px=6.0), \
+            ctx.clock.now_s() - t0
+
+    ref_pose, uv0, vis0, pose_t = next_pose()
     found: dict[int, tuple] = {}
     samples = []   # (t, {target: power}, {target: intensity})
-    t0 = ctx.clock.now_s()
-    n_needed = int(np.ceil(th.window_s / th.sample_period_s)) + 1
-    targets = [t.target for t in ctx.cfg.targets]
-    rows = []
     while True:
         t = ctx.clock.now_s() - t0
+        if (t - pose_t >= th.window_s and len(found) < len(targets)
+                and ci + 1 < len(ref_candidates)):
+            missing = sorted(set(targets) - set(found))
+            ctx.emit("info", f"thermal: target(s) {missing} not seen at {ref_pose}: next pose")
+            ref_pose, uv0, vis0, pose_t = next_pose()
+            found, samples = {}, []
+            t = ctx.clock.now_s() - t0
         power, inten = {}, {}
         for tg in ctx.cfg.targets:
             r = ctx.hw.supplies[tg.supply].read(tg.channel)
@@ -219,11 +238,12 @@ def thermal_stability(ctx, ref_pose, model: RoughModel):
             for k in targets:
                 ctx.measure(f"thermal.power_w.T{k}", power[k], units="W", low=th.min_power_w)
             ctx.measure("thermal.stable_time_s", t, units="s", high=th.timeout_s)
-            return found
+            return found, ref_pose
         if t >= th.timeout_s:
-            names = sorted(unstable or targets)
+            names = sorted(set(unstable or targets) | (set(targets) - set(found)))
             desc = ", ".join(f"target {k} ({ctx.cfg.target_heater(k).supply} "
-                             f"ch{ctx.cfg.target_heater(k).channel})" for k in names)
+                             f"ch{ctx.cfg.target_heater(k).channel})"
+                             + ("" if k in found else " not seen") for k in names)
             ctx.step.data.update(unstable_heaters=names, n_samples=len(samples))
             ctx.measure("thermal.stable_time_s", None, units="s", high=th.timeout_s,
                         description=f"not stable: {desc}")

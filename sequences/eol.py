@@ -15,13 +15,13 @@ from scipy.optimize import least_squares
 from host.calibration.estimator import predict_uv
 from host.calibration.simulation import Extrinsics
 from host.station.engine import Step
+from host.station.record import Outcome
 from sequences import common
 from sequences.calibrate import captured_rows, step_sweep, step_thermal
 from sequences.common import guess_of, observations_from_rows
 
 NAME = "eol"
 ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
-MIN_VERIFY_POINTS = 10
 
 
 def steps() -> list[Step]:
@@ -91,10 +91,10 @@ def step_verify(ctx):
 def verify_on_unit(ctx, obs, extrinsics: Extrinsics):
     """Compare held-out detections with the unit's own reprojection (its ACTIVE block)."""
     n = len(obs)
-    ctx.measure("verify.n_points", n, units="count", low=MIN_VERIFY_POINTS)
-    if n < MIN_VERIFY_POINTS:
-        ctx.fail(f"only {n} held-out points to verify on (need {MIN_VERIFY_POINTS})",
-                 "verify.n_points")
+    lim = ctx.cfg.limits.verify_n_points
+    m = ctx.measure("verify.n_points", n, lim)
+    if m.outcome is not Outcome.PASS or n == 0:
+        ctx.fail(f"only {n} held-out points to verify on (need {lim.low})", "verify.n_points")
     Xc = extrinsics.points_in_camera(obs.omega_x_deg, obs.omega_z_deg)      # (n, K, 3) per row
     X = Xc[np.arange(n), obs.target_idx0]                                     # (n, 3)
     sensor = ctx.hw.sensor

@@ -86,6 +86,7 @@ limits:
   verify_angular_rms_arcsec: {units: arcsec, high: 120, marginal_high: 90}
   target_drift_px: {units: px, high: 0.25, marginal_high: 0.15}
   n_points: {units: count, low: 200}
+  verify_n_points: {units: count, low: 20}
   parameters:
     u0: {units: px, low: 170, high: 214}
     v0: {units: px, low: 124, high: 164}

@@ -229,6 +229,7 @@ class LimitsSection(_Model):
     verify_angular_rms_arcsec: Limit = _lim("arcsec", high=120.0, mh=90.0)
     target_drift_px: Limit = _lim("px", high=0.25, mh=0.15)
     n_points: Limit = _lim("count", low=200)
+    verify_n_points: Limit = _lim("count", low=20)     # held-out points the unit reprojects
     #: calibrated parameter ranges (units: px, or 1 for k, s and the polynomial coefficients)
     parameters: dict[str, Limit] = Field(default_factory=lambda: {
         "u0": _lim("px", 170, 214), "v0": _lim("px", 124, 164),

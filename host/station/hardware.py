@@ -73,12 +73,11 @@ class Hardware:
                 pass
 
 
-def build_hardware(cfg, endpoints: dict | None = None, sensor=None) -> Hardware:
-    """``sensor``: an already-built sensor driver to use instead of the config's (tests)."""
+def build_hardware(cfg, endpoints: dict | None = None) -> Hardware:
     hw = cfg.hardware
     return Hardware(table=make_driver("table", hw.table, endpoints),
                     supplies={h.name: make_driver("heater", h, endpoints) for h in hw.heaters},
-                    sensor=sensor if sensor is not None else make_driver("sensor", hw.sensor, endpoints))
+                    sensor=make_driver("sensor", hw.sensor, endpoints))
 
 
 def backup_factory(cfg, endpoints: dict | None = None):
@@ -90,9 +89,9 @@ def backup_factory(cfg, endpoints: dict | None = None):
     return open_backup
 
 
-def open_hardware(cfg, endpoints: dict | None = None, sensor=None) -> Hardware:
+def open_hardware(cfg, endpoints: dict | None = None) -> Hardware:
     """Build and open every driver; a failure closes what was opened and raises SafetyError."""
-    hwb = build_hardware(cfg, endpoints, sensor)
+    hwb = build_hardware(cfg, endpoints)
     opened = []
     try:
         for d in hwb.drivers():

@@ -56,8 +56,7 @@ class Station:
     simulator host for the duration of a batch."""
 
     def __init__(self, loaded, *, runs_dir: str | None = None, database: str | None = None,
-                 sim_endpoints: dict | None = None, events: EventLog | None = None,
-                 sensor=None):
+                 sim_endpoints: dict | None = None, events: EventLog | None = None):
         self.loaded = loaded
         self.cfg = loaded.config
         self.runs_dir = Path(runs_dir or self.cfg.station.runs_dir)
@@ -65,7 +64,6 @@ class Station:
                                          else self.cfg.station.database))
         self.events = events or EventLog()
         self._sim_endpoints = sim_endpoints
-        self._sensor = sensor      # an in-process sensor driver (tests), else from the config
         self.sim = None            # SimHandle when this process started the simulators
         self.control = None        # simulator control client (simulated station)
         self.hw = None
@@ -106,8 +104,7 @@ class Station:
             self.clock = SimClock(self.control)
             self._mounted = self.cfg.hardware.sensor.sim_device
         try:
-            sensor = self._sensor(self.control) if callable(self._sensor) else self._sensor
-            self.hw = open_hardware(self.cfg, self.endpoints, sensor=sensor)
+            self.hw = open_hardware(self.cfg, self.endpoints)
         except DriverError as exc:
             raise SafetyError(f"cannot open the hardware: {exc}") from exc
         th, sf = self.cfg.thermal, self.cfg.safety
@@ -156,7 +153,7 @@ class Station:
         (else the configured one stays: a wrong-serial unit is then what the station finds)."""
         name = self.sim_unit_device(serial)
         dev = self.cfg.hardware.sensor
-        if self._sensor is not None or name is None or name == self._mounted:
+        if name is None or name == self._mounted:
             return
         from host.station.hardware import make_driver
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import threading
 import time
 
-from drivers.errors import CommsError, DriverStateError, HardwareFault
+from drivers.errors import DriverStateError
 from drivers.interfaces import ChannelReading, HeaterSupply, RotaryTable, TableStatus
 
 
@@ -118,108 +118,4 @@ class FakeSupply(HeaterSupply):
                               *self.prot.get(channel, (0.0, 0.0)))
 
 
-__all__ = ["FakeTable", "FakeSupply", "CommsError", "HardwareFault"]
 
-
-# --------------------------------------------------------------------------------------------------
-class RenderingSensor:
-    """An in-process SensorUnderTest double for developing the sequences before the CAN sensor
-    simulator exists: renders frames with host.frames from the simulators' TRUE table pose and
-    heater temperatures (read over the sim control channel), keeps a staged/active block, and
-    reprojects with the active block's model. Not a substitute for the wire-level simulator."""
-
-    name = "rendering_sensor"
-
-    def __init__(self, control, serial="SN-SIM-1", camera=None, extrinsics=None,
-                 deterministic=False):
-        from host.calibration.models import TABLE2_TRUE_INTRINSICS
-        from host.calibration.simulation import TABLE2_TRUE_EXTRINSICS
-
-        self.control = control
-        self.serial = serial
-        self.camera = camera or TABLE2_TRUE_INTRINSICS
-        self.extrinsics = extrinsics or TABLE2_TRUE_EXTRINSICS
-        self.staged = None
-        self.active = None
-        self.n_frames = 0
-        self.bytes_read = 0
-        self.is_open = False
-        self.session = "default"
-        self.unlocked = False
-        self.deterministic = deterministic   # noise seeded by the pose, not the frame count
-
-    def open(self):
-        self.is_open = True
-        return self
-
-    def close(self):
-        self.is_open = False
-
-    def safe_state(self):
-        return []
-
-    def identify(self):
-        from drivers.interfaces import SensorIdentity
-
-        return SensorIdentity(self.serial, "IRHSFW-1.0.0")
-
-    def enter_session(self, session):
-        self.session = session
-        if session == "default":
-            self.unlocked = False
-
-    def unlock(self):
-        self.unlocked = True
-
-    def capture(self, windows=None):
-        from drivers.interfaces import Frame
-        from host.frames.render import render_frame
-
-        st = self.control.state()
-        ox, oz = st["table"]["omega_x_deg"], st["table"]["omega_z_deg"]
-        temps = [st["heaters"][str(k)]["temp_c"] for k in (1, 2, 3)]
-        self.n_frames += 1
-        seed = (int(round(ox * 100)) * 100003 + int(round(oz * 100))) if self.deterministic \
-            else self.n_frames
-        f = render_frame(self.camera, self.extrinsics, temps, ox, oz, seed=seed % (1 << 31),
-                         windows=windows)
-        if windows:
-            self.bytes_read += sum(w.width * w.height * 2 for w in windows)
-            return Frame(self.n_frames, st["time_s"], None, list(f.windows), f.window_pixels)
-        self.bytes_read += f.pixels.size * 2
-        return Frame(self.n_frames, st["time_s"], f.pixels)
-
-    def read_active_block(self):
-        return self.active or b""
-
-    def write_staged_block(self, block):
-        assert self.session == "programming" and self.unlocked
-        self.staged = bytes(block)
-
-    def read_staged_block(self):
-        return self.staged
-
-    def commit_staged_block(self):
-        from drivers.interfaces import ParameterState, StoreStatus
-        from host import paramblock
-
-        paramblock.check(paramblock.decode(self.staged), self.serial, 384, 288)
-        self.active = self.staged
-        return ParameterState(StoreStatus.VALID, "A", 1, paramblock.decode(self.active).crc32)
-
-    def parameter_state(self):
-        from drivers.interfaces import ParameterState, StoreStatus
-
-        return ParameterState(StoreStatus.VALID if self.active else StoreStatus.UNCALIBRATED,
-                              "A" if self.active else None, 1 if self.active else None, None)
-
-    def _model(self):
-        from host import paramblock
-
-        return paramblock.decode(self.active).model
-
-    def cam2world(self, pixels_uv):
-        return self._model().unproject(pixels_uv)
-
-    def world2cam(self, rays_xyz):
-        return self._model().project(rays_xyz)[0]

@@ -1,5 +1,7 @@
-"""kill -9 of the station in the middle of the sweep, then --resume: completes, no pose captured
-twice, nothing journaled lost, the result equals an uninterrupted run's."""
+"""kill -9 of `irhs run` in the middle of the sweep, then `irhs run --resume RUN_ID`: it completes,
+no pose is captured twice, nothing journaled is lost, the result is the fit of exactly the
+journaled observations and equals an uninterrupted run's (within the frame noise). Real
+simulators over the wire (tests/station/simcfg.py), started by the test."""
 import json
 import os
 import signal
@@ -7,7 +9,6 @@ import subprocess
 import sys
 import time
 
-import numpy as np
 import pytest
 
 from drivers.sim.launcher import start_simulators
@@ -16,24 +17,30 @@ from host.calibration.obsio import read_obs_csv
 from host.station.config import load_config
 from host.station.record import Outcome, load_record
 from sequences.common import guess_of
+from tests.station.simcfg import small_config
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = pytest.mark.timeout(240)
+SERIAL = "IRHS-T-0001"
 
 
 @pytest.fixture(scope="module")
 def sims(tmp_path_factory):
-    cfg = load_config("station_config/sim.yaml", check_drivers=False).config
-    with start_simulators(cfg.simulator) as sim:
-        p = tmp_path_factory.mktemp("eps") / "endpoints.json"
-        p.write_text(json.dumps({"endpoints": sim.endpoints, "control": sim.control_endpoint}))
-        sim.eps_file = str(p)
+    tmp = tmp_path_factory.mktemp("sim")
+    loaded, text = small_config(tmp)
+    cfg_file = tmp / "sim_small.yaml"
+    cfg_file.write_text(text)
+    with start_simulators(loaded.config.simulator) as sim:
+        eps = tmp / "endpoints.json"
+        eps.write_text(json.dumps({"endpoints": sim.endpoints, "control": sim.control_endpoint}))
+        sim.cli = ["--config", str(cfg_file), "--sim-endpoints", str(eps)]
         yield sim
 
 
-def _proc(sims, runs, serial, *resume):
-    return subprocess.Popen([sys.executable, "-m", "tests.station._station_proc", sims.eps_file,
-                             str(runs), serial, *resume], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+def _irhs(sims, runs, *extra):
+    return subprocess.Popen([sys.executable, "-m", "host.cli", "run", *sims.cli, "--runs-dir",
+                             str(runs), "--sequence", "calibrate", "--serial", SERIAL,
+                             "--operator", "tester", "--quiet", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def _journal(rd):
@@ -41,63 +48,58 @@ def _journal(rd):
     return [json.loads(l) for l in p.read_text().splitlines()] if p.exists() else []
 
 
-def _result(rd):
-    return json.loads((rd / "result.json").read_text())
-
-
 def test_kill_9_mid_sweep_then_resume(sims, tmp_path):
     sims.control.call("reset")
     runs = tmp_path / "runs"
-    p = _proc(sims, runs, "SN-RES-1")
+    p = _irhs(sims, runs)
     t0 = time.monotonic()
     rd = None
-    while time.monotonic() - t0 < 120:
-        dirs = list(runs.glob("2*")) if runs.exists() else []
+    while time.monotonic() - t0 < 90:
+        dirs = [d for d in runs.glob("2*")] if runs.exists() else []
         if dirs:
             rd = dirs[0]
-            if sum(e["kind"] == "pose_captured" for e in _journal(rd)) >= 100:
+            if sum(e["kind"] == "pose_captured" for e in _journal(rd)) >= 15:
                 break
-        time.sleep(0.02)
+        time.sleep(0.01)
     os.kill(p.pid, signal.SIGKILL)
-    p.wait()
+    p.communicate()
     assert rd is not None
     before = [e for e in _journal(rd) if e["kind"] == "pose_captured"]
-    assert 100 <= len(before) < 336, len(before)
-    assert load_record(rd).outcome is None           # crashed: no verdict written
-    # the simulators were left as the crash left them (heaters on): resume re-establishes
-    r = _proc(sims, runs, "SN-RES-1", rd.name)
-    out, err = r.communicate(timeout=240)
-    assert r.returncode == 0, err
-    assert json.loads(out)["outcome"] == "PASS"
+    assert 15 <= len(before) < 35, len(before)
+    assert load_record(rd).outcome is None           # crashed: no verdict
+    # nothing drove the safe state (kill -9): the simulated heaters are still on
+    assert any(h["output_on"] for h in sims.control.state()["heaters"].values())
+
+    r = _irhs(sims, runs, "--resume", rd.name)
+    out, err = r.communicate(timeout=180)
+    assert r.returncode == 0, err + out
     rec = load_record(rd)
     assert rec.outcome is Outcome.PASS and rec.resumed == 1 and rec.interrupted_steps
+    assert not any(h["output_on"] for h in sims.control.state()["heaters"].values())
     journal = _journal(rd)
-    captured = [e["pose"] for e in journal if e["kind"] == "pose_captured"]
-    assert len(captured) == len(set(captured)), "a pose was captured twice"
-    # every pose journaled before the crash is kept unchanged
+    captured = [e["pose"] for e in journal if e["kind"] in ("pose_captured", "pose_skipped")]
+    assert len(captured) == len(set(captured)) == 56, "a pose was captured twice"
     after = {e["pose"]: e for e in journal if e["kind"] == "pose_captured"}
-    for e in before:
+    for e in before:                                 # journaled before the crash: kept as is
         assert after[e["pose"]]["rows"] == e["rows"]
-    # the CSV equals the journal (rebuilt on resume), and the result is the fit of exactly it
+    # observations.csv is exactly the journal, and result.json is the fit of exactly it
     obs = read_obs_csv(rd / "observations.csv")
     rows = [r for e in sorted(after.values(), key=lambda e: e["seq"]) if e["set"] == "fit"
             for r in e["rows"]]
     assert len(obs) == len(rows)
     cfg = load_config(rd / "config.yaml", check_drivers=False).config
     ref = calibrate(obs, guess_of(cfg), cfg.estimator.options())
-    res = _result(rd)
+    res = json.loads((rd / "result.json").read_text())
     assert res["intrinsics"]["u0"] == pytest.approx(ref.intrinsics.u0, abs=1e-9)
     assert res["mre_px"] == pytest.approx(ref.mre_px, abs=1e-12)
 
-    # an uninterrupted run of the same unit on the same simulators gives the same result
+    # an uninterrupted run of the same unit gives the same result, within the frames' noise
     sims.control.call("reset")
-    u = _proc(sims, tmp_path / "runs2", "SN-RES-1")
-    out, err = u.communicate(timeout=240)
-    assert u.returncode == 0, err
-    rd2 = next((tmp_path / "runs2").glob("2*"))
-    res2 = _result(rd2)
-    for k in ("u0", "v0", "k", "s", "a0"):
-        assert res["intrinsics"][k] == pytest.approx(res2["intrinsics"][k], rel=1e-4, abs=2e-3), k
+    u = _irhs(sims, tmp_path / "runs2")
+    out, err = u.communicate(timeout=180)
+    assert u.returncode == 0, err + out
+    res2 = json.loads((next((tmp_path / "runs2").glob("2*")) / "result.json").read_text())
     assert res["n_points"] == res2["n_points"]
-    assert abs(res["mre_px"] - res2["mre_px"]) < 2e-3
-    assert np.isfinite(res["mre_px"])
+    for k in ("u0", "v0", "k", "s", "a0"):
+        tol = 5 * max(res["std"][k], res2["std"][k]) + 1e-6
+        assert abs(res["intrinsics"][k] - res2["intrinsics"][k]) <= tol, k

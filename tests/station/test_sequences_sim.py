@@ -1,116 +1,145 @@
-"""The sequences against the real table and supply simulators (Modbus TCP, SCPI over TCP), with
-the sensor as an in-process rendering double until the CAN sensor simulator is wired in.
+"""The sequences against the real simulators over the wire: the table over Modbus TCP, the SCPI
+heater supply over TCP, the sensors over slcan/ISO-TP/UDS running the firmware library (a small
+pose plan and fast heaters: tests/station/simcfg.py).
 
 Each fault ends in the safe state, asserted on the simulators (outputs off, axes stopped), with
-the right outcome and a complete journal."""
+the right outcome and nothing lost from the journal."""
 import json
+import subprocess
+import sys
 
 import pytest
 
+from drivers.sim.control import ControlClient
 from drivers.sim.launcher import start_simulators
 from host import paramblock
-from host.station.config import parse_config
 from host.station.record import Outcome, load_record, sha256_file
 from host.station.runner import Station
-from tests.station.fakes import RenderingSensor
+from host.station.store import Store
+from tests.station.simcfg import small_config
 from tests.station.simrig import TriggerLog, assert_sim_safe, sigint_soon
 
-SIM_YAML_FULL = open("station_config/sim.yaml").read()
-# reports are the reports area's; the station tests only check that they are produced (one test)
-SIM_YAML = SIM_YAML_FULL.replace("report_formats: [html, pdf, json]", "report_formats: []")
-assert SIM_YAML != SIM_YAML_FULL
+pytestmark = pytest.mark.timeout(120)
+UNIT1, UNIT2 = "IRHS-T-0001", "IRHS-T-0002"
 
 
 @pytest.fixture(scope="module")
-def sims():
-    loaded = parse_config(SIM_YAML, "station_config/sim.yaml", check_drivers=False)
+def sims(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("sim")
+    loaded, _ = small_config(tmp)
     with start_simulators(loaded.config.simulator) as sim:
+        sim.tmp = tmp
+        ep = sim.endpoints["unit1"]
+        sim.unit1 = ControlClient(ep["host"], ep["control_port"])
         yield sim
+        sim.unit1.close()
 
 
 @pytest.fixture
 def station(sims, tmp_path):
     sims.control.call("reset")
-    made = {}
+    sims.unit1.call("clear_faults")
 
-    def make(text=SIM_YAML, serial="SN-SIM-1", log=None):
-        loaded = parse_config(text, "station_config/sim.yaml", check_drivers=False)
-        log = log or TriggerLog()
-
-        def sensor(control):
-            made["sensor"] = RenderingSensor(control, serial=serial)
-            return made["sensor"]
-
-        st = Station(loaded, runs_dir=str(tmp_path / "runs"), sensor=sensor, events=log,
-                     sim_endpoints={"endpoints": sims.endpoints,
-                                    "control": sims.control_endpoint})
-        st.log = log
-        st.made = made
+    def make(runs=None, **updates):
+        loaded, _ = small_config(sims.tmp, **updates)
+        st = Station(loaded, runs_dir=str(runs or tmp_path / "runs"), events=TriggerLog(),
+                     sim_endpoints={"endpoints": sims.endpoints, "control": sims.control_endpoint})
+        st.log = st.events
         return st
     return make
 
 
-def _run(st, serial="SN-SIM-1", sequence="calibrate"):
+def _run(st, serial=UNIT1, sequence="calibrate", state=None):
     with st:
-        _, recs = st.run_batch(sequence, [serial], operator="tester")
+        _, recs = st.run_batch(sequence, [serial], operator="tester", state=state)
     return recs[0]
 
 
-def test_calibrate_passes_and_stores_everything(station, sims):
-    st = station(SIM_YAML_FULL.replace("report_formats: [html, pdf, json]", "report_formats: [json]"))
-    rec = _run(st)
-    assert rec.outcome is Outcome.PASS, rec.failure
-    assert_sim_safe(sims.control)
-    rd = st.runs_dir / rec.run_id
-    disk = load_record(rd)
-    assert disk.outcome is Outcome.PASS and disk.unit.serial_read == "SN-SIM-1"
-    # every attachment exists with the recorded hash
-    names = {a.name for a in disk.attachments}
-    assert {"config", "events", "observations", "holdout", "detections", "frames_index", "thermal",
-            "reference", "result", "block", "verification", "residuals"} <= names
-    for a in disk.attachments:
-        assert sha256_file(rd / a.path) == a.sha256
-    # the unit's active block is byte for byte the uploaded block
-    block = (rd / "block.bin").read_bytes()
-    assert st.made["sensor"].active == block
-    assert paramblock.decode(block).serial == "SN-SIM-1"
-    # each pose at most once, fit and held-out sets disjoint
-    journal = [json.loads(l) for l in open(rd / "journal.jsonl")]
-    poses = [e["pose"] for e in journal if e["kind"] in ("pose_captured", "pose_skipped")]
-    assert len(poses) == len(set(poses)) == 684
-    obs = (rd / "observations.csv").read_text().splitlines()
-    hold = (rd / "holdout.csv").read_text().splitlines()
-    assert obs[0] == "pose,omega_x_deg,omega_z_deg,target,u,v"
-    assert not {l.split(",")[0] for l in obs[1:]} & {l.split(",")[0] for l in hold[1:]}
-    assert disk.summary["verify_mre_px"] < 0.35 and disk.upload.readback_equal
-    m = disk.measurement("verify_mre_px")
-    assert m.units == "px" and m.high == 0.35 and m.outcome is Outcome.PASS
-    # the results store
-    db = st.__class__  # noqa: F841 - store is closed; reopen
-    from host.station.store import Store
+def _journal(st, rec):
+    return [json.loads(l) for l in open(st.runs_dir / rec.run_id / "journal.jsonl")]
 
+
+def _assert_journal_complete(st, rec):
+    """Every pose journaled is in the observation files, each pose once."""
+    rd = st.runs_dir / rec.run_id
+    j = [e for e in _journal(st, rec) if e["kind"] == "pose_captured"]
+    assert len({e["pose"] for e in j}) == len(j)
+    for name, which in (("observations.csv", "fit"), ("holdout.csv", "holdout")):
+        n = sum(len(e["rows"]) for e in j if e["set"] == which)
+        p = rd / name
+        assert (len(p.read_text().splitlines()) - 1 if p.exists() else 0) == n
+
+
+def test_batch_of_two_units_passes_and_stores_everything(station, sims, tmp_path):
+    st = station(station={"report_formats": ["json"]})
+    with st:
+        batch_id, recs = st.run_batch("calibrate", [UNIT1, UNIT2], operator="tester")
+        assert [r.outcome for r in recs] == [Outcome.PASS, Outcome.PASS], [r.failure for r in recs]
+        active = {}
+        for r in recs:                    # each unit's active block, read over CAN
+            st.mount_unit(r.dut_id)
+            active[r.dut_id] = bytes(st.hw.sensor.read_active_block())
+    assert_sim_safe(sims.control)
+    for rec in recs:
+        rd = st.runs_dir / rec.run_id
+        disk = load_record(rd)
+        assert disk.outcome is Outcome.PASS and disk.unit.serial_read == rec.dut_id
+        assert disk.unit.software_version and disk.batch_id == batch_id
+        names = {a.name for a in disk.attachments}
+        assert {"config", "events", "observations", "holdout", "detections", "frames_index",
+                "thermal", "reference", "result", "block", "verification", "residuals"} <= names
+        for a in disk.attachments:
+            assert sha256_file(rd / a.path) == a.sha256, a.name
+        block = (rd / "block.bin").read_bytes()
+        assert active[rec.dut_id] == block                     # the unit holds what was uploaded
+        assert paramblock.decode(block).serial == rec.dut_id
+        assert disk.upload.block_crc32 == paramblock.decode(block).crc32
+        _assert_journal_complete(st, rec)
+        hold = {l.split(",")[0] for l in (rd / "holdout.csv").read_text().splitlines()[1:]}
+        fit = {l.split(",")[0] for l in (rd / "observations.csv").read_text().splitlines()[1:]}
+        assert hold and fit and not hold & fit
+        m = disk.measurement("verify_mre_px")
+        assert m.units == "px" and m.high == 0.35 and m.outcome is Outcome.PASS
+        assert disk.cycle_time["virtual_s"] > 100              # the simulators' virtual clock
+        assert (rd / "report.json").is_file()                  # reports at the end of the run
+    assert (st.runs_dir / "batches" / batch_id / "batch.json").is_file()
     s = Store(st.db_path)
     try:
-        assert s.run(rec.run_id)["outcome"] == "PASS"
-        assert len(s.uploads_of("SN-SIM-1")) == 1
-        assert s.uploads_of("SN-SIM-1")[0]["block_crc32"] == paramblock.decode(block).crc32
+        assert s.batch(batch_id)["n_pass"] == 2
+        assert [r["outcome"] for r in s.batch_runs(batch_id)] == ["PASS", "PASS"]
+        ups = s.uploads_of(UNIT1)
+        assert len(ups) == 1 and ups[0]["readback_equal"] == 1 and ups[0]["operator"] == "tester"
     finally:
         s.close()
-    assert rec.cycle_time["virtual_s"] > 600     # thermal wait + 684-pose sweep, virtual
-    assert (rd / "report.json").is_file()        # written by reports at the end of the run
-    assert list((st.runs_dir / "batches").glob("*/batch.json"))
+    # irhs history shows it, from the store
+    r = subprocess.run([sys.executable, "-m", "host.cli", "history", UNIT1, "--database",
+                        str(st.db_path)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "calibrate" in r.stdout and "PASS" in r.stdout
+    assert f"crc32=0x{paramblock.decode(active[UNIT1]).crc32:08X}" in r.stdout
+
+    # upload sequence: a result made for UNIT2 is refused for UNIT1; UNIT1's own is accepted
+    st2 = station(runs=st.runs_dir)
+    rec = _run(st2, UNIT1, "upload", state={"result_run_id": recs[1].run_id})
+    assert rec.outcome is Outcome.FAIL and rec.failure.measurement == "result_serial_match"
+    assert UNIT2 in rec.failure.message
+    rec = _run(station(runs=st.runs_dir), UNIT1, "upload", state={"result_run_id": recs[0].run_id})
+    assert rec.outcome is Outcome.PASS and rec.upload.result_run_id == recs[0].run_id
+
+    # eol on the calibrated unit: verification only, no upload
+    rec = _run(station(runs=st.runs_dir), UNIT1, "eol")
+    assert rec.outcome is Outcome.PASS, rec.failure
+    assert rec.upload is None and rec.summary["verify_mre_px"] < 0.35
+    assert_sim_safe(sims.control)
 
 
 def test_wrong_serial_fails_before_any_heat(station, sims):
-    st = station(serial="SN-OTHER")
-    rec = _run(st, serial="SN-SIM-1")
+    rec = _run(station(), serial="IRHS-T-0099")     # the unit on the bench is IRHS-T-0001
     assert rec.outcome is Outcome.FAIL
     assert rec.failure.step == "identify" and rec.failure.measurement == "serial_match"
-    assert "SN-OTHER" in rec.failure.message
+    assert UNIT1 in rec.failure.message
     assert rec.step("heaters_on").outcome is Outcome.SKIPPED
     assert_sim_safe(sims.control)
-    st_ = sims.control.state()
-    assert all(h["voltage_set_v"] == 0.0 for h in st_["heaters"].values())
+    assert all(h["voltage_set_v"] == 0.0 for h in sims.control.state()["heaters"].values())
 
 
 def test_heater_never_stabilises(station, sims):
@@ -128,7 +157,7 @@ def test_heater_never_stabilises(station, sims):
 
 def test_table_fault_mid_sweep(station, sims):
     st = station()
-    st.log.on("progress", lambda d: d.get("task") == "poses" and d.get("done", 0) >= 120,
+    st.log.on("progress", lambda d: d.get("task") == "poses" and d.get("done", 0) >= 25,
               lambda: sims.control.set_fault("following_error", axis="z"))
     rec = _run(st)
     assert rec.outcome is Outcome.ERROR
@@ -136,11 +165,38 @@ def test_table_fault_mid_sweep(station, sims):
     assert s.outcome is Outcome.ERROR and s.error.type == "HardwareFault"
     assert rec.failure.step == "sweep"
     assert_sim_safe(sims.control)
-    # nothing lost: every pose journaled before the fault is in observations.csv
-    rd = st.runs_dir / rec.run_id
-    journal = [json.loads(l) for l in open(rd / "journal.jsonl")]
-    rows = sum(len(e["rows"]) for e in journal if e["kind"] == "pose_captured" and e["set"] == "fit")
-    assert rows == len((rd / "observations.csv").read_text().splitlines()) - 1 > 0
+    _assert_journal_complete(st, rec)
+
+
+def test_lost_can_mid_sweep(station, sims):
+    st = station()
+    st.log.on("progress", lambda d: d.get("task") == "poses" and d.get("done", 0) >= 25,
+              lambda: sims.unit1.call("set_fault", fault={"kind": "silent", "count": None}))
+    rec = _run(st)
+    assert rec.outcome is Outcome.ERROR
+    s = rec.step("sweep")
+    assert s.outcome is Outcome.ERROR and s.error.type in ("DriverTimeout", "CommsError")
+    assert_sim_safe(sims.control)
+    _assert_journal_complete(st, rec)
+    assert sum(e["kind"] == "pose_captured" for e in _journal(st, rec)) >= 10
+
+
+@pytest.mark.parametrize("fault", [{"kind": "reset", "sid": 0x2E, "when": "before"},
+                                   {"kind": "power_cut", "sid": 0x31, "n_byte_ops": 60}],
+                         ids=["reset_during_write", "power_cut_during_commit"])
+def test_sensor_reset_during_upload(station, sims, fault):
+    st = station()
+    st.log.on("step_start", lambda d: d.get("step") == "upload",
+              lambda: sims.unit1.call("set_fault", fault=fault))
+    with st:
+        _, recs = st.run_batch("calibrate", [UNIT1], operator="tester")
+        active = bytes(st.hw.sensor.read_active_block())
+    rec = recs[0]
+    assert rec.outcome is Outcome.PASS, rec.failure
+    up = rec.step("upload")
+    assert up.data["resets"] and up.data["resets"][0]["kept"] in ("old", "none")
+    assert active == (st.runs_dir / rec.run_id / "block.bin").read_bytes()
+    assert_sim_safe(sims.control)
 
 
 PHASES = ["identify", "home", "heaters_on", "thermal_stability", "sweep", "calibrate",
@@ -162,5 +218,5 @@ def test_ctrl_c_in_every_phase(station, sims, phase):
     assert names.index(where) >= names.index(phase)
     assert rec.step("heaters_off").outcome is Outcome.PASS
     assert_sim_safe(sims.control)
-    disk = load_record(st.runs_dir / rec.run_id)
-    assert disk.outcome is Outcome.ABORTED
+    assert load_record(st.runs_dir / rec.run_id).outcome is Outcome.ABORTED
+    _assert_journal_complete(st, rec)
