@@ -11,8 +11,7 @@ import io
 import json
 import xml.etree.ElementTree as ET
 
-from host.calibration.models import fit_invpol, scaramuzza_to_ocam
-from host.calibration.obsio import format_ocam_txt, parse_result_json
+from host.calibration.obsio import result_to_ocam_txt
 from host.station.record import Outcome
 from reports.source import RunData
 
@@ -144,6 +143,4 @@ def ocam_txt(result_text: str, path: str = "result.json") -> tuple[str, float]:
     """OCamCalib ``calib_results.txt`` of a stored RESULT.json through the calibration core's
     exact reparametrisation (:func:`host.calibration.models.scaramuzza_to_ocam`), with the inverse
     polynomial fitted by its ``findinvpoly`` equivalent. Returns (text, invpol max error px)."""
-    model, _ex = parse_result_json(result_text, path)
-    invpol, err = fit_invpol(scaramuzza_to_ocam(model))
-    return format_ocam_txt(scaramuzza_to_ocam(model, invpol)), err
+    return result_to_ocam_txt(result_text, path)

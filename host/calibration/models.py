@@ -70,7 +70,7 @@ def _solve_rho(poly_full, lut, theta, clamp=False, cos_sin=None):
     then the branch end, used by the estimator to keep residuals finite). ``cos_sin`` may pass
     (cos theta, sin theta) when the caller has them."""
     rho_t, th_t = lut
-    theta = np.asarray(theta, float)
+    theta = np.atleast_1d(np.asarray(theta, float))
     ok = (theta >= 0) & (theta <= th_t[-1])
     rho = np.interp(theta, th_t, rho_t)
     rho_end = rho.copy()
@@ -91,11 +91,14 @@ def _solve_rho(poly_full, lut, theta, clamp=False, cos_sin=None):
     return np.where(ok, rho, np.nan), ok
 
 
-def _radial_jac(X, r, rho, drho_dr, drho_dz):
-    """d(u', v')/dX (N,2,3) of u' = rho x / r, v' = rho y / r, given rho(r, z)'s partials."""
+def _radial_jac(X, r, rho, drho_dr, drho_dz, axis=None):
+    """d(u', v')/dX (N,2,3) of u' = rho x / r, v' = rho y / r, given rho(r, z)'s partials.
+    ``axis`` marks rays on the optical axis (r = 0, passed as r = 1): there rho / r -> d rho/dr."""
     inv_r = 1.0 / r
     cx, sy = X[:, 0] * inv_r, X[:, 1] * inv_r
     q = rho * inv_r                       # rho / r
+    if axis is not None and axis.any():
+        q = np.where(axis, drho_dr, q)
     a = drho_dr - q
     J = np.empty((len(r), 2, 3))
     axy = a * cx * sy
@@ -117,7 +120,7 @@ def _poly_image_plane(X, poly_full, lut, jac=False, clamp=False):
     n = np.hypot(r, X[:, 2])
     ns = np.where(n > 0, n, 1.0)
     rho, ok = _solve_rho(poly_full, lut, theta, clamp=clamp, cos_sin=(X[:, 2] / ns, r / ns))
-    ok = ok & (r > 0)
+    ok = ok & ((r > 0) | (X[:, 2] > 0))     # on the optical axis (r = 0, z > 0): rho = 0, the centre
     rs = np.where(r > 0, r, 1.0)
     up, vp = rho * X[:, 0] / rs, rho * X[:, 1] / rs
     if not jac:
@@ -132,7 +135,7 @@ def _poly_image_plane(X, poly_full, lut, jac=False, clamp=False):
         drho_dc[:, 0] = rs / D
         for i in range(1, len(poly_full)):
             drho_dc[:, i] = drho_dc[:, i - 1] * rho
-    J_X = _radial_jac(X, rs, rho, drho_dr, drho_dz)
+    J_X = _radial_jac(X, rs, rho, drho_dr, drho_dz, axis=r == 0)
     J_c = np.empty((len(X), 2, len(poly_full)))
     J_c[:, 0, :] = drho_dc * (X[:, 0] / rs)[:, None]
     J_c[:, 1, :] = drho_dc * (X[:, 1] / rs)[:, None]
@@ -185,17 +188,18 @@ class EquidistantModel:
         cphi = np.where(r > 0, X[:, 0] / rs, 1.0)
         sphi = np.where(r > 0, X[:, 1] / rs, 0.0)
         uv = np.stack([self.u0 + rho * cphi, self.v0 + rho * sphi], -1)
-        valid = np.isfinite(uv).all(-1) & (n2 > 0)
+        valid = np.isfinite(uv).all(-1) & (n2 > 0) & ((r > 0) | (X[:, 2] > 0))  # r = 0, z < 0: no azimuth
         if not jac:
             return _finish(uv, valid)
         with np.errstate(invalid="ignore", divide="ignore"):
-            J_X = _radial_jac(X, rs, rho, self.f_px * X[:, 2] / n2, -self.f_px * r / n2)
+            J_X = _radial_jac(X, rs, rho, self.f_px * X[:, 2] / n2, -self.f_px * r / n2,
+                              axis=r == 0)
         J_p = np.zeros((len(X), 2, 3))
         J_p[:, 0, 0] = 1.0
         J_p[:, 1, 1] = 1.0
         J_p[:, 0, 2] = theta * cphi
         J_p[:, 1, 2] = theta * sphi
-        return _finish(uv, valid & (r > 0), J_X, J_p)
+        return _finish(uv, valid, J_X, J_p)
 
     def unproject(self, uv):
         uv = np.atleast_2d(np.asarray(uv, float))
@@ -273,8 +277,11 @@ class ScaramuzzaModel:
         return _cached_lut(self, self.poly_full())
 
     def rho_of_theta(self, theta):
-        """Smallest positive rho whose ray has field angle ``theta`` (radians); NaN where none."""
-        return _solve_rho(self.poly_full(), self._theta_lut(), theta)[0]
+        """Smallest positive rho whose ray has field angle ``theta`` (radians, scalar or array of
+        any shape; the result has the same shape); NaN where none."""
+        th = np.asarray(theta, float)
+        rho = _solve_rho(self.poly_full(), self._theta_lut(), th.ravel())[0].reshape(th.shape)
+        return float(rho) if rho.ndim == 0 else rho
 
     def project(self, X_cam):
         return self.project_jac(X_cam, jac=False)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from host.calibration.models import OCamModel, ScaramuzzaModel
+from host.calibration.models import OCamModel, ScaramuzzaModel, fit_invpol, scaramuzza_to_ocam
 from host.calibration.simulation import CalibrationGuess, Extrinsics, Observations
 from host.errors import InputError
 
@@ -346,6 +346,29 @@ def format_ocam_txt(model: OCamModel) -> str:
     for head, block in zip(_OCAM_HEADERS, blocks):
         out += [head, "", block, ""]
     return "\n".join(out) + "\n"
+
+
+def result_to_ocam_txt(result, path="RESULT.json", max_err_px: float = 1e-3) -> tuple[str, float]:
+    """OCamCalib ``calib_results.txt`` text of a calibration result, through the exact
+    reparametrisation :func:`host.calibration.models.scaramuzza_to_ocam`, with the world2cam
+    inverse polynomial fitted like OCamCalib's ``findinvpoly`` to within ``max_err_px``.
+
+    ``result`` is RESULT.json text, a loaded RESULT.json document (dict), a CalibrationResult or a
+    ScaramuzzaModel; ``path`` names it in errors. Returns (text, invpol max error px)."""
+    if not max_err_px > 0:
+        raise InputError("must be > 0", field="max_err_px", value=max_err_px)
+    if isinstance(result, ScaramuzzaModel):
+        model = result
+    elif isinstance(result, str):
+        model = parse_result_json(result, path)[0]
+    elif isinstance(result, dict):
+        model = parse_result_json(json.dumps(result), path)[0]
+    elif isinstance(getattr(result, "intrinsics", None), ScaramuzzaModel):
+        model = result.intrinsics
+    else:
+        raise InputError("not a calibration result", path=path, value=type(result).__name__)
+    invpol, err = fit_invpol(scaramuzza_to_ocam(model), max_err_px)
+    return format_ocam_txt(scaramuzza_to_ocam(model, invpol)), err
 
 
 # --------------------------------------------------------------------------- models from files

@@ -18,8 +18,7 @@ def add_arguments(parser):
 def run(args) -> int:
     from pathlib import Path
 
-    from host.calibration.models import fit_invpol, scaramuzza_to_ocam
-    from host.calibration.obsio import format_ocam_txt, parse_result_json, read_text
+    from host.calibration.obsio import parse_ocam_txt, read_text, result_to_ocam_txt
     from host.errors import InputError
 
     if not args.max_err_px > 0:
@@ -27,10 +26,8 @@ def run(args) -> int:
     out = Path(args.out)
     if not out.parent.exists():
         raise InputError("directory does not exist", path=str(out.parent), field="--out")
-    model, _ = parse_result_json(read_text(args.result), args.result)
-    ocam = scaramuzza_to_ocam(model)
-    invpol, err = fit_invpol(ocam, args.max_err_px)
-    ocam = scaramuzza_to_ocam(model, invpol)
-    out.write_text(format_ocam_txt(ocam), encoding="utf-8")
-    print(f"wrote {out} (invpol degree {len(invpol) - 1}, max error {err:.2e} px)")
+    text, err = result_to_ocam_txt(read_text(args.result), args.result, args.max_err_px)
+    out.write_text(text, encoding="utf-8")
+    degree = len(parse_ocam_txt(text, str(out)).invpol) - 1
+    print(f"wrote {out} (invpol degree {degree}, max error {err:.2e} px)")
     return 0

@@ -149,3 +149,42 @@ def test_scaramuzza_to_ocam_is_exact_and_invpol_fits():
     o2 = OCamModel(o.xc, o.yc, o.c, o.d, o.e, o.ss, o.width, o.height, invpol)
     fast = o2.project_fast(camera_to_ocam_frame(X))
     assert np.max(np.abs(fast - m.project(X)[0])) < 2e-3
+
+
+def _centre_uv(model):
+    """(u, v) of the principal point: (u0, v0) for ours, (yc, xc) for OCamCalib's (x = row)."""
+    return np.array([model.yc, model.xc]) if isinstance(model, OCamModel) else \
+        np.array([model.u0, model.v0])
+
+
+@pytest.mark.parametrize("name,model", MODELS, ids=[m[0] for m in MODELS])
+def test_ray_on_the_optical_axis_projects_to_the_centre(name, model):
+    """r = 0 exactly: the centre (the firmware's answer), valid, with finite Jacobians that match
+    finite differences (the limit rho / r -> d rho / dr)."""
+    axis = np.array([[0.0, 0.0, -2.0]]) if isinstance(model, OCamModel) else np.array([[0.0, 0.0, 2.0]])
+    uv, valid = model.project(axis)
+    assert valid.all()
+    assert np.array_equal(uv[0], _centre_uv(model))
+    assert np.allclose(model.unproject(uv)[0], axis[0] / 2.0, atol=1e-12)
+    _, valid, J_X, J_p = model.project_jac(axis)
+    assert valid.all() and np.isfinite(J_X).all() and np.isfinite(J_p).all()
+    h = 1e-6
+    for i in range(3):
+        d = np.zeros(3)
+        d[i] = h
+        num = (model.project(axis + d)[0] - model.project(axis - d)[0]) / (2 * h)
+        assert np.allclose(J_X[:, :, i], num, rtol=1e-6, atol=1e-6 * np.abs(J_X).max()), i
+    behind = -axis                      # straight backwards: no image point
+    assert not model.project(behind)[1].any()
+
+
+def test_rho_of_theta_accepts_scalars_and_keeps_shapes():
+    m = TABLE2_TRUE_INTRINSICS
+    th = np.radians([[10.0, 45.0], [80.0, 95.0]])
+    rho = m.rho_of_theta(th)
+    assert rho.shape == (2, 2)
+    one = m.rho_of_theta(float(th[0, 1]))
+    assert isinstance(one, float) and one == rho[0, 1]
+    assert m.rho_of_theta(0.0) == 0.0
+    # the root: rho cos(theta) = P(rho) sin(theta)
+    assert one * np.cos(th[0, 1]) == pytest.approx(m.P(one) * np.sin(th[0, 1]), abs=1e-9)

@@ -113,3 +113,31 @@ def test_ocam_txt_errors():
         parse_ocam_txt(good.replace("-7.4e+02", "7.4e+02"), "c.txt")
     with pytest.raises(InputError, match="c.txt:3.*not a number"):
         parse_ocam_txt(good.replace("630.1", "x630"), "c.txt")
+
+
+def test_result_to_ocam_txt_from_text_document_result_or_model():
+    """One exporter for RESULT.json text, its loaded document, a CalibrationResult and a model:
+    the same calib_results.txt, which reads back as the exact reparametrisation and whose
+    world2cam agrees with our projection to the fitted inverse polynomial's error."""
+    from host.calibration.models import OCamModel, camera_to_ocam_frame, scaramuzza_to_ocam
+    from host.calibration.obsio import result_to_ocam_txt
+
+    res = calibrate(simulate(0.3, 8)[0])
+    text = format_result_json(res)
+    outs = [result_to_ocam_txt(text), result_to_ocam_txt(json.loads(text)),
+            result_to_ocam_txt(res), result_to_ocam_txt(res.intrinsics)]
+    assert len({o[0] for o in outs}) == 1
+    txt, err = outs[0]
+    assert 0 < err < 1e-3
+    back = parse_ocam_txt(txt)
+    exact = scaramuzza_to_ocam(res.intrinsics)
+    assert isinstance(back, OCamModel)
+    assert np.allclose(back.params, exact.params, rtol=1e-15, atol=0)
+    X = res.intrinsics.unproject(np.array([[30.0, 40.0], [200.0, 150.0], [350.0, 260.0]]))
+    uv = res.intrinsics.project(X)[0]
+    assert np.max(np.abs(back.project(camera_to_ocam_frame(X))[0] - uv)) < 1e-9
+    assert np.max(np.abs(back.project_fast(camera_to_ocam_frame(X)) - uv)) < 1e-3
+    with pytest.raises(InputError, match="intrinsics"):
+        result_to_ocam_txt('{"extrinsics": {}}', "bad.json")
+    with pytest.raises(InputError, match="not a calibration result"):
+        result_to_ocam_txt(3.0)
