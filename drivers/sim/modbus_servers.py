@@ -47,6 +47,7 @@ class _ModbusSimServer:
         self.framer = framer
         self._server = None
         self._reply_fault = None
+        self._delay_s = 0.0
 
     def _devices(self):
         raise NotImplementedError
@@ -84,14 +85,17 @@ class _ModbusSimServer:
         return new_connection
 
     async def _comm_fault_hook(self):
-        """Called once per request; returns an exception code to answer with, or None."""
+        """Called once per request; returns an exception code to answer with, or None. A 'delay'
+        is served by ``_late`` after the request has been carried out (the reply is late, the
+        device acted on time), so a late reply never acts on the world after its client gave up."""
         from pymodbus.constants import ExcCodes
 
+        self._delay_s = 0.0
         fault = self.world.comm_fault(self.name)
         if fault is None:
             return None
         if fault.kind == "delay":
-            await asyncio.sleep(fault.delay_s)
+            self._delay_s = fault.delay_s
             return None
         if fault.kind == "exception":
             try:
@@ -100,6 +104,12 @@ class _ModbusSimServer:
                 return ExcCodes.DEVICE_FAILURE
         self._reply_fault = fault
         return None
+
+    async def _late(self, result):
+        if self._delay_s:
+            delay, self._delay_s = self._delay_s, 0.0
+            await asyncio.sleep(delay)
+        return result
 
     async def start(self) -> dict:
         from pymodbus import FramerType
@@ -158,10 +168,13 @@ class TableModbusServer(_ModbusSimServer):
         regs[TableMap.POS_Z_ADDR0:TableMap.POS_Z_ADDR0 + 2] = int32_to_regs(self._counts(z["encoder_deg"]), wo)
 
     async def _action(self, function_code, start_address, address, count, registers, set_values):
-        from pymodbus.constants import ExcCodes
-
         if (exc := await self._comm_fault_hook()) is not None:
             return exc
+        return await self._late(self._table_request(start_address, address, registers, set_values))
+
+    def _table_request(self, start_address, address, registers, set_values):
+        from pymodbus.constants import ExcCodes
+
         if set_values is None:
             self._refresh(registers)
             return None
@@ -230,10 +243,13 @@ class Rd60xxServer(_ModbusSimServer):
         regs[m.OCP_ADDR0] = round(c.ocp_a / m.I_SCALE)
 
     async def _action(self, ch, function_code, start_address, address, count, registers, set_values):
-        from pymodbus.constants import ExcCodes
-
         if (exc := await self._comm_fault_hook()) is not None:
             return exc
+        return await self._late(self._supply_request(ch, address, registers, set_values))
+
+    def _supply_request(self, ch, address, registers, set_values):
+        from pymodbus.constants import ExcCodes
+
         self._refresh(ch, registers)
         if set_values is None:
             return None
