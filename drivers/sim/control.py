@@ -4,6 +4,7 @@ Request ``{"op": NAME, ...}`` -> reply ``{"ok": true, "result": ...}`` or ``{"ok
 
     ping                                   -> "pong"
     state                                  -> world.state() (axes, heaters, virtual time, faults)
+    now                                    -> virtual now_s (cheap)
     set_fault   {"fault": FaultSpec}       -> null
     clear_faults                           -> null
     advance     {"dt_s": s}                -> virtual now_s
@@ -84,6 +85,8 @@ class ControlServer:
             return "pong"
         if op == "state":
             return w.state()
+        if op == "now":
+            return w.clock.now_s()
         if op == "set_fault":
             w.set_fault(req["fault"])
             return None
@@ -112,12 +115,16 @@ class ControlError(RuntimeError):
 
 
 class ControlClient:
-    """Blocking client of the control channel (for tests, the station and ``irhs sim status``)."""
+    """Blocking client of the control channel (for tests, the station and ``irhs sim status``).
+    Thread-safe: one request/reply at a time on its connection."""
 
     def __init__(self, host: str, port: int, timeout_s: float = 10.0):
+        import threading
+
         self.host, self.port, self.timeout_s = host, port, timeout_s
         self._sock = None
         self._file = None
+        self._lock = threading.RLock()
 
     def _connect(self):
         if self._sock is None:
@@ -129,29 +136,31 @@ class ControlClient:
             self._file = self._sock.makefile("rwb")
 
     def call(self, op: str, **kwargs):
-        self._connect()
-        try:
-            self._file.write((json.dumps({"op": op, **kwargs}) + "\n").encode())
-            self._file.flush()
-            raw = self._file.readline()
-        except OSError as exc:
-            self.close()
-            raise ControlError(f"control channel {self.host}:{self.port}: {exc}") from exc
-        if not raw:
-            self.close()
-            raise ControlError(f"control channel {self.host}:{self.port} closed")
+        with self._lock:
+            self._connect()
+            try:
+                self._file.write((json.dumps({"op": op, **kwargs}) + "\n").encode())
+                self._file.flush()
+                raw = self._file.readline()
+            except OSError as exc:
+                self.close()
+                raise ControlError(f"control channel {self.host}:{self.port}: {exc}") from exc
+            if not raw:
+                self.close()
+                raise ControlError(f"control channel {self.host}:{self.port} closed")
         reply = json.loads(raw)
         if not reply["ok"]:
             raise ControlError(f"simulator refused {op!r}: {reply['error']}")
         return reply["result"]
 
     def close(self):
-        if self._sock is not None:
-            try:
-                self._file.close()
-                self._sock.close()
-            finally:
-                self._sock = self._file = None
+        with self._lock:
+            if self._sock is not None:
+                try:
+                    self._file.close()
+                    self._sock.close()
+                finally:
+                    self._sock = self._file = None
 
     # -- convenience -------------------------------------------------------------------------------
     def ping(self) -> bool:
@@ -181,7 +190,7 @@ class ControlClient:
         return self.call("settle_heaters", tol_c=tol_c, max_s=max_s)
 
     def now_s(self) -> float:
-        return self.state()["time_s"]
+        return self.call("now")
 
     def table_pose_deg(self) -> tuple[float, float]:
         t = self.state()["table"]

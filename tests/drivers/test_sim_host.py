@@ -182,3 +182,26 @@ def test_rd60xx_over_modbus_tcp_gateway_single_unit():
                                                        "tcp_port": sim.endpoint("r")["port"]}], "timeout_s": 0.5})
         with pytest.raises(ProtocolError):     # no unit 9 on that gateway
             wrong.open()
+
+
+def test_control_client_shared_by_threads():
+    import threading
+
+    with start_simulators({"devices": []}) as sim:
+        errors, done = [], []
+
+        def worker():
+            try:
+                for _ in range(50):
+                    assert sim.control.advance(1.0) > 0
+                    assert isinstance(sim.control.state()["time_s"], float)
+                done.append(1)
+            except Exception as exc:  # noqa: BLE001 - collected for the assertion
+                errors.append(exc)
+        threads = [threading.Thread(target=worker) for _ in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(30)
+        assert not errors and len(done) == 4
+        assert sim.control.now_s() == pytest.approx(200.0)
