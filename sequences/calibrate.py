@@ -22,7 +22,7 @@ from sequences.common import (capture, detect_frame, guess_model, guess_of, mode
                               observations_from_rows, predicted_windows)
 
 NAME = "calibrate"
-SURVEY_POSES = 8          # full frames that seed the first fitted rough model
+SURVEY_POSES = 10         # poses (wide windows, full frames if needed) seeding the rough model
 MIN_ROUGH_POINTS = 18     # fit points needed before the rough model is fitted
 
 
@@ -209,9 +209,13 @@ def step_sweep(ctx):
         status = table.wait_in_position(move_t)
         if pose.index in survey_idx or sw.model.source == "guess":
             # survey (or no fitted model yet): wide windows around the predicted spots, read and
-            # detected before moving on; a full frame if one is missed
-            frame, res, mode = _survey_capture(ctx, sw, pose)
-            sw.commit(pose, status, frame, res, mode)
+            # detected before moving on; a miss: a full frame at a survey pose, else a re-read
+            # at the end of the sweep (with the fitted model by then)
+            got = _survey_capture(ctx, sw, pose, allow_full=pose.index in survey_idx)
+            if got is None:
+                retry.append(pose)
+            else:
+                sw.commit(pose, status, *got)
             sw.since_ref += 1
             ctx.progress("poses", len(sw.captured) + len(sw.skipped), total,
                          f"full={sw.full_frames} model={sw.model.source}")
@@ -244,12 +248,25 @@ def step_sweep(ctx):
             if j < len(todo):
                 table.move_to(todo[j].omega_x_deg, todo[j].omega_z_deg)
         i = j
-    for pose in retry:                           # missed windows: full frames
+    for pose in retry:          # missed: windows of the model fitted by now, else a full frame
+        if sw.expect_empty(pose):
+            ctx.run_dir.journal("pose_skipped", pose=pose.index, seq=sw.seq, reason="predicted empty")
+            sw.skipped.add(pose.index)
+            sw.seq += 1
+            continue
         table.move_to(pose.omega_x_deg, pose.omega_z_deg)
         status = table.wait_in_position(move_t)
-        frame = capture(ctx, None)
-        res = detect_frame(frame, cfg, predicted=_guess_pred(sw, pose), gate_px=20.0)
-        sw.commit(pose, status, frame, res, "full")
+        wins, pred = sw.windows_for(pose)
+        res = None
+        if wins:
+            frame = capture(ctx, wins)
+            res = detect_frame(frame, cfg, predicted=pred)
+            mode = "windows"
+        if res is None or sw.missed(pose, pred, res):
+            frame = capture(ctx, None)
+            res = detect_frame(frame, cfg, predicted=_guess_pred(sw, pose), gate_px=20.0)
+            mode = "full"
+        sw.commit(pose, status, frame, res, mode)
         ctx.progress("poses", len(sw.captured) + len(sw.skipped), total, "retry")
     if ctx.state.get("ref_spots"):
         _reference_visit(ctx, sw, ref_pose, move=True)
@@ -270,10 +287,10 @@ def step_sweep(ctx):
 SURVEY_WINDOW_PX = 64
 
 
-def _survey_capture(ctx, sw, pose):
-    """Survey pose: windows of SURVEY_WINDOW_PX around the spots the current (rough or guessed)
-    model predicts; if a predicted target is neither found nor rejected near its prediction, the
-    full frame is read (the guess may be far off)."""
+def _survey_capture(ctx, sw, pose, allow_full=True):
+    """Windows of SURVEY_WINDOW_PX around the spots the current (rough or guessed) model
+    predicts. If a predicted target is neither found nor rejected near its prediction: the full
+    frame (the guess may be far off) when ``allow_full``, else None (re-read later)."""
     wins, pred = predicted_windows(sw.model, pose.omega_x_deg, pose.omega_z_deg,
                                    SURVEY_WINDOW_PX, sw.W, sw.H)
     if wins:
@@ -281,6 +298,8 @@ def _survey_capture(ctx, sw, pose):
         res = detect_frame(frame, ctx.cfg, predicted=pred, gate_px=30.0)
         if not sw.missed(pose, pred, res, gate_px=0.5 * SURVEY_WINDOW_PX):
             return frame, res, "windows"
+    if not allow_full:
+        return None
     frame = capture(ctx, None)
     return frame, detect_frame(frame, ctx.cfg, predicted=pred, gate_px=30.0), "full"
 

@@ -200,9 +200,22 @@ class Engine:
             attempts += 1
             rec.attempts = attempts
             rec.error, rec.message = None, ""
+            trips0 = len(self.safety.trips) if self.safety is not None else 0
             outcome, exc = self._attempt(step, ctx, opts.timeout_s if not step.always
                                          else max(opts.timeout_s, self.teardown_timeout_s))
             retryable = isinstance(exc, (CommsError, StepTimeout)) and not isinstance(exc, HardwareFault)
+            if self.safety is not None and len(self.safety.trips) > trips0:
+                # the watchdog forced the safe state during this attempt: whatever the call
+                # that was interrupted raised, the step is an ERROR and is not retried
+                reason = self.safety.trips[-1]
+                self.safety.trip_reason = None
+                retryable = False
+                if outcome is not Outcome.ABORTED:
+                    outcome = Outcome.ERROR
+                    if not (rec.message or "").startswith("watchdog"):
+                        rec.message = f"watchdog: {reason}" + (f" ({rec.message})" if rec.message else "")
+                    if rec.error is None:
+                        rec.error = ErrorInfo(type="WatchdogTrip", message=reason)
             if outcome is Outcome.ERROR and retryable and attempts <= opts.retries:
                 self.emit("step_retry", f"step {step.name}: {exc}; retry {attempts}/{opts.retries}",
                           step=step.name, attempt=attempts)

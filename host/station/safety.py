@@ -86,6 +86,7 @@ class SafetyController:
         self._stop = threading.Event()
         self.trip_reason: str | None = None
         self.trip_exc: type[WatchdogTrip] = WatchdogTrip
+        self.trips: list[str] = []     # every watchdog trip's reason, in order
         self._main_ident = threading.main_thread().ident
         self.interrupt_main = True
         self.history: list[dict] = []   # every safe-state action: reason, problems, time
@@ -213,6 +214,7 @@ class SafetyController:
             if reason is None:
                 continue
             self.trip_reason, self.trip_exc = reason, exc
+            self.trips.append(reason)
             self.emit("watchdog", f"WATCHDOG: {reason}", reason=reason)
             self.safe_state(f"watchdog: {reason}", use_backup=self._backup_factory is not None)
             with self._lock:

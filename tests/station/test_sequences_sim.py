@@ -7,6 +7,7 @@ the right outcome and nothing lost from the journal."""
 import json
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -219,4 +220,36 @@ def test_ctrl_c_in_every_phase(station, sims, phase):
     assert rec.step("heaters_off").outcome is Outcome.PASS
     assert_sim_safe(sims.control)
     assert load_record(st.runs_dir / rec.run_id).outcome is Outcome.ABORTED
+    _assert_journal_complete(st, rec)
+
+
+def test_watchdog_switches_heaters_off_during_a_hung_table_call(station, sims):
+    """A table reply that does not come (the driver waits 30 s for it) while the heaters are on:
+    the watchdog switches the heaters off over its own connection within the heartbeat timeout,
+    while the sequence is still stuck in the call, then interrupts it."""
+    st = station(safety={"heartbeat_timeout_s": 4.0},
+                 hardware={"table": {"settings": {"host": "127.0.0.1", "port": 0, "timeout_s": 30.0}}})
+    seen = {}
+
+    def hang():
+        sims.control.set_fault("delay", device="table_tcp", delay_s=15.0, count=1)
+
+    def watchdog_safe_state():
+        seen["heaters_on"] = [h["output_on"] for h in sims.control.state()["heaters"].values()]
+        seen["t"] = time.monotonic()
+
+    st.log.on("progress", lambda d: d.get("task") == "poses" and d.get("done", 0) >= 20, hang)
+    st.log.on("safe_state", lambda d: d.get("reason", "").startswith("watchdog"),
+              watchdog_safe_state)
+    t0 = time.monotonic()
+    rec = _run(st)
+    assert time.monotonic() - t0 < 60
+    assert rec.outcome is Outcome.ERROR
+    assert "no heartbeat" in rec.step("sweep").message
+    assert seen["heaters_on"] == [False, False, False]   # off while the call still hung
+    kinds = [(k, d.get("step"), d.get("reason", "")) for k, m, d in st.log.seen]
+    i_off = next(i for i, (k, _, r) in enumerate(kinds) if k == "safe_state" and r.startswith("watchdog"))
+    i_end = kinds.index(("step_end", "sweep", ""))
+    assert i_off < i_end                                   # before the sweep got control back
+    assert_sim_safe(sims.control)
     _assert_journal_complete(st, rec)

@@ -1,0 +1,122 @@
+"""Station benchmark: one unit's calibrate run on the simulated station (station_config/sim.yaml,
+the paper's full 684-pose plan, sensor over slcan/CAN at 1 Mbit/s running the firmware).
+
+Prints
+* the host's overhead per pose: sweep wall time NOT spent inside driver calls (detection,
+  rough-model refits, journaling with fsync, bookkeeping), per imaged pose; and the time inside
+  driver calls (the simulated hardware and its Python CAN/Modbus stacks) for comparison;
+* the estimated real-hardware cycle time of the unit (the simulators' virtual clock: motion,
+  settling, heater lag, bus time at the configured bitrate);
+* the paper's procedure on the same simulated hardware: every one of the 684 poses visited and a
+  full frame read out at each (motion measured by driving the whole plan on the simulated table,
+  one full-frame read-out measured on the simulated sensor, times 684), against the station's
+  windowed sweep.
+
+    .venv/bin/python bench/bench_station.py
+"""
+from __future__ import annotations
+
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+class Timed:
+    """Wraps a driver: every method call's wall time is added to ``spent`` (per method)."""
+
+    def __init__(self, inner, spent: dict):
+        object.__setattr__(self, "_inner", inner)
+        object.__setattr__(self, "_spent", spent)
+
+    def __getattr__(self, name):
+        attr = getattr(self._inner, name)
+        if not callable(attr):
+            return attr
+
+        def call(*a, **kw):
+            t0 = time.perf_counter()
+            try:
+                return attr(*a, **kw)
+            finally:
+                dt = time.perf_counter() - t0
+                s = self._spent.setdefault(name, [0.0, 0])
+                s[0] += dt
+                s[1] += 1
+        return call
+
+
+def main() -> int:
+    from host.station.config import parse_config
+    from host.station.events import EventLog
+    from host.station.plan import build_plan
+    from host.station.runner import Station
+
+    text = Path("station_config/sim.yaml").read_text().replace(
+        "report_formats: [html, pdf, json]", "report_formats: []")
+    loaded = parse_config(text, "station_config/sim.yaml")
+    serial = "IRHS-SIM-0001"
+    spent: dict = {}
+    with tempfile.TemporaryDirectory() as tmp, \
+            Station(loaded, runs_dir=tmp, events=EventLog(quiet=True)) as st:
+        hw = st.hw
+        hw.table, hw.sensor = Timed(hw.table, spent), Timed(hw.sensor, spent)
+        hw.supplies = {k: Timed(v, spent) for k, v in hw.supplies.items()}
+        t0 = time.perf_counter()
+        _, (rec,) = st.run_batch("calibrate", [serial], operator="bench")
+        wall = time.perf_counter() - t0
+        sweep = rec.step("sweep")
+        # the paper's procedure on the same simulated hardware
+        plan = build_plan(loaded.config.pose_plan)
+        table = st.hw.table._inner
+        v0 = st.clock.now_s()
+        table.home(300)
+        for p in plan:
+            table.move_to(p.omega_x_deg, p.omega_z_deg)
+            table.wait_in_position(120)
+        motion_all_s = st.clock.now_s() - v0
+        st.hw.sensor._inner.enter_session("extended")
+        full = []
+        for _ in range(3):
+            v0 = st.clock.now_s()
+            st.hw.sensor._inner.capture(None)
+            full.append(st.clock.now_s() - v0)
+        full_s = statistics.median(full)
+    assert rec.outcome.value == "PASS", rec.failure
+    d = sweep.data
+    n_imaged = d["n_imaged"]
+    # driver time during the sweep only: approximate by all driver time minus the other steps'
+    other = sum(s.duration_s for s in rec.steps if s.name != "sweep")
+    drv = sum(v[0] for v in spent.values())
+    drv_sweep = max(drv - other, 0.0)
+    host_sweep = sweep.duration_s - drv_sweep
+    thermal_s = rec.step("thermal_stability").data["stable_after_s"]
+    virt = rec.cycle_time["virtual_s"]
+    paper = thermal_s + motion_all_s + len(plan) * full_s
+    print(f"unit {serial}: {rec.outcome.value}, MRE {rec.summary['mre_px']:.4f} px, "
+          f"verify {rec.summary['verify_mre_px']:.4f} px; host wall {wall:.1f} s for the run")
+    print(f"sweep: {len(plan)} planned poses, {n_imaged} imaged ({d['windowed']} windowed, "
+          f"{d['full_frames']} full frames, {d['retried']} re-read), {d['n_skipped']} predicted "
+          f"empty; {d['n_fit_points']} fit + {d['n_holdout_points']} held-out points")
+    print(f"host overhead per imaged pose (sweep wall not inside driver calls): "
+          f"{1e3 * host_sweep / n_imaged:.1f} ms   (inside driver calls: "
+          f"{1e3 * drv_sweep / n_imaged:.1f} ms/pose, simulated hardware + CAN/Modbus stacks)")
+    top = sorted(spent.items(), key=lambda kv: -kv[1][0])[:5]
+    print("driver time by method: " + ", ".join(f"{k} {v[0]:.1f} s/{v[1]}" for k, v in top))
+    print(f"estimated real-hardware cycle time of one unit: {virt:.0f} s = {virt / 3600:.2f} h "
+          f"(thermal stabilisation {thermal_s:.0f} s, sweep + fit + upload + verification "
+          f"{virt - thermal_s:.0f} s)")
+    print(f"paper's procedure on the same hardware (684 poses, a full frame at each): "
+          f"{paper:.0f} s = {paper / 3600:.2f} h  (motion over all poses {motion_all_s:.0f} s, "
+          f"full-frame read-out {full_s:.2f} s x {len(plan)} = {len(plan) * full_s:.0f} s, "
+          f"thermal {thermal_s:.0f} s)")
+    print(f"ratio paper / station: {paper / virt:.2f}x; sweep alone: "
+          f"{(motion_all_s + len(plan) * full_s) / (virt - thermal_s):.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
