@@ -48,21 +48,22 @@ def load_sim_config(path: str | None):
             text = fh.read()
     except OSError as exc:
         raise InputError(f"cannot read: {exc.strerror}", path=path) from None
-    from host.station.yamlload import load_yaml
+    from host.station.yamlload import line_of, load_yaml, plain
 
-    data = load_yaml(text, path) or {}
-    if not isinstance(data, dict):
+    top = load_yaml(text, path) or {}
+    if not isinstance(top, dict):
         raise ConfigError("expected a mapping at the top level", path=path)
-    prefix = ""
-    if "simulator" in data:
-        data, prefix = (data["simulator"] or {}), "simulator."
+    base: tuple = ("simulator",) if "simulator" in top else ()
+    data = (top["simulator"] or {}) if base else top
     try:
-        return SimConfig.model_validate(dict(data))
+        return SimConfig.model_validate(plain(data))
     except ValidationError as exc:
         first = exc.errors()[0]
-        field = prefix + ".".join(str(p) for p in first["loc"])
-        raise ConfigError(first["msg"], path=path, field=field or None,
-                          value=first.get("input") if not isinstance(first.get("input"), dict) else None) from None
+        loc = base + tuple(first["loc"])
+        bad = first.get("input")
+        raise ConfigError(first["msg"], path=path, field=".".join(str(p) for p in loc) or None,
+                          value=None if isinstance(bad, (dict, list)) else bad,
+                          line=line_of(top, loc)) from None
 
 
 def _up(args) -> int:
