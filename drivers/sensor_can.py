@@ -256,8 +256,10 @@ class CanSensor(SensorUnderTest):
         self._heartbeat: dict | None = None
         self._store_frame: dict | None = None
         self._heartbeat_t = 0.0
-        self._uptime_ms: int | None = None
-        self._reset_seen = False
+        self._uptime_ms: int | None = None        # last uptime read by DID 0xFD03 (request order)
+        self._reset_seen = False                  # that uptime went back: the unit rebooted
+        self._hb_uptime_ms: int | None = None     # last heartbeat uptime (its own ordered stream)
+        self._hb_reboots = 0
         self._bus_error: str | None = None
         self._corrupt_frames = 0
         self._session = SESSIONS["default"]
@@ -375,9 +377,9 @@ class CanSensor(SensorUnderTest):
         with self._status_lock:
             if msg.arbitration_id == HEARTBEAT_ID:
                 up = int(sig["UptimeMs"])
-                if self._uptime_ms is not None and up < self._uptime_ms:
-                    self._reset_seen = True
-                self._uptime_ms = up
+                if self._hb_uptime_ms is not None and up < self._hb_uptime_ms:
+                    self._hb_reboots += 1
+                self._hb_uptime_ms = up
                 self._heartbeat = {k: int(v) for k, v in sig.items()}
                 self._heartbeat_t = time.monotonic()
             else:
@@ -698,12 +700,14 @@ class CanSensor(SensorUnderTest):
 
     # -- status frames, reset, safe state -----------------------------------------------------
     def status(self) -> dict:
-        """The last decoded heartbeat and store-status frames (DBC signal names) and the heartbeat's
-        age in seconds (None before the first one)."""
+        """The last decoded heartbeat and store-status frames (DBC signal names, integer values), the
+        heartbeat's age in seconds (None before the first one) and how many times the heartbeat's
+        UptimeMs went back (reboots seen on the bus, informational: the UDS calls detect reboots
+        themselves from DID 0xFD03)."""
         with self._status_lock:
             age = time.monotonic() - self._heartbeat_t if self._heartbeat else None
             return {"heartbeat": dict(self._heartbeat or {}), "store_status": dict(self._store_frame or {}),
-                    "heartbeat_age_s": age, "reset_seen": self._reset_seen}
+                    "heartbeat_age_s": age, "reboots_seen_on_heartbeat": self._hb_reboots}
 
     def wait_heartbeat(self, timeout_s: float) -> dict:
         """Block until a heartbeat frame arrives; DriverTimeout if none does in ``timeout_s``."""
@@ -720,7 +724,7 @@ class CanSensor(SensorUnderTest):
             c.ecu_reset(0x01 if hard else 0x03)
         self._session = SESSIONS["default"]
         with self._status_lock:
-            self._uptime_ms = None
+            self._uptime_ms = self._hb_uptime_ms = None
 
     def safe_state(self) -> list[str]:
         """Back to the default session (aborts an upload, discards a staged block)."""

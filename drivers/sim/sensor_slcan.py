@@ -29,9 +29,9 @@ document to ``truth_path`` (``host.calibration.obsio.parse_result_json`` reads i
 Faults, from the options' ``faults`` list, the device's own control port (endpoint key
 ``control_port``: the JSON-lines protocol of :mod:`drivers.sim.control`, ops below) or the host's
 comm faults (``world.set_fault`` with ``device`` = this device's name: ``drop`` = one response CAN
-frame lost, ``garbage`` = one corrupted, ``delay`` = reply late, ``short`` = response cut after its
-first frame, ``lost_comms`` = the sensor falls silent, ``exception`` = a negative response with NRC
-``code``):
+frame lost, ``garbage`` = one corrupted, ``delay`` = reply late, ``short`` = only the first CAN
+frame of the next response is sent (a multi-frame response stops after its first frame),
+``lost_comms`` = the sensor falls silent, ``exception`` = a negative response with NRC ``code``):
 
     ping | state | truth | power_cycle | clear_faults | set_fault {"fault": SensorFault}
 
@@ -67,6 +67,7 @@ STORE_STATUS_ID = 0x181
 HEARTBEAT_PERIOD_S = 0.1
 STORE_STATUS_PERIOD_S = 1.0
 PADDING = 0xCC
+STREAM_FRAMES = 64
 
 
 class SensorFault(BaseModel):
@@ -193,7 +194,7 @@ class SimulatedSensor:
         for f in opt.faults:
             self.set_fault(f)
         self.stats = {"frames_rx": 0, "frames_tx": 0, "bytes_rx": 0, "bytes_tx": 0, "bus_time_s": 0.0,
-                      "requests": 0, "captures": 0, "power_cycles": 0, "dropped": 0, "corrupted": 0,
+                      "bus_time_periodic_s": 0.0, "requests": 0, "captures": 0, "power_cycles": 0, "dropped": 0, "corrupted": 0,
                       "malformed_lines": 0}
         self.last_capture: dict | None = None
         if opt.truth_path:
@@ -280,6 +281,7 @@ class _Connection:
             error_handler=lambda exc: log.debug("sensor %s: ISO-TP: %s", device.name, exc))
         self.closed = False
         self.pending_bus_s = 0.0
+        self.response_frames_left: int | None = None
         self._frame_s: dict[int, float] = {}
 
     # -- ISO-TP callbacks (non-blocking)
@@ -295,6 +297,11 @@ class _Connection:
     def _tp_tx(self, msg) -> None:
         self.out_frames.append(SlcanFrame(msg.arbitration_id, bytes(msg.data), msg.is_extended_id,
                                           msg.is_fd, msg.bitrate_switch))
+        if len(self.out_frames) >= STREAM_FRAMES and not self.closed and not self._silent():
+            # a long burst of consecutive frames: hand it to the socket now, so the tester parses
+            # while the rest is generated (the bus time is spent at the end, in _flush)
+            frames, self.out_frames = self.out_frames, []
+            self.writer.write(self._emit(frames))
 
     # -- bus
     def _bus_time(self, n_data: int) -> float:
@@ -321,7 +328,8 @@ class _Connection:
             stats["bytes_tx"] += n
             self.pending_bus_s += self._bus_time(n)
         drop, corrupt = s.fault("drop_frames"), s.fault("corrupt_frames")
-        if drop is None and corrupt is None and self.dev.world.comm_fault(self.dev.name, consume=False) is None:
+        if (drop is None and corrupt is None and self.response_frames_left is None
+                and self.dev.world.comm_fault(self.dev.name, consume=False) is None):
             return b"".join(f.to_line() for f in frames)            # the fast path: no fault armed
         chunks = []
         for f in frames:
@@ -330,7 +338,10 @@ class _Connection:
                 chunks.append(line)
                 continue
             wf = self.dev.world.comm_fault(self.dev.name, consume=False)
-            if wf is not None and wf.kind in ("drop", "garbage"):
+            if self.response_frames_left is not None:
+                action = "drop" if self.response_frames_left <= 0 else None
+                self.response_frames_left -= 1
+            elif wf is not None and wf.kind in ("drop", "garbage"):
                 self.dev.world.comm_fault(self.dev.name)
                 action = "drop" if wf.kind == "drop" else "corrupt"
             else:
@@ -366,10 +377,17 @@ class _Connection:
             await self.writer.drain()
 
     async def periodic(self, frames) -> None:
-        if not self.adapter.is_open or self.closed:
+        """Send periodic status frames. They share the bus with the UDS traffic but run alongside
+        it, so their bus time is counted (``bus_time_periodic_s``), not spent on the clock."""
+        if not self.adapter.is_open or self.closed or self._silent():
             return
-        self.out_frames.extend(frames)
-        await self._flush()
+        stats = self.sensor.stats
+        stats["frames_tx"] += len(frames)
+        for f in frames:
+            stats["bytes_tx"] += len(f.data)
+            stats["bus_time_periodic_s"] += self._bus_time(len(f.data))
+        self.writer.write(b"".join(f.to_line() for f in frames))
+        await self.writer.drain()
 
     # -- UDS
     async def _request(self, pdu: bytes, functional: bool = False) -> None:
@@ -405,14 +423,15 @@ class _Connection:
             await asyncio.sleep(wf.delay_s)
         if self._silent():
             return
-        short = wf is not None and wf.kind == "short"
+        if wf is not None and wf.kind == "short":
+            self.dev.world.comm_fault(self.dev.name)
+            self.response_frames_left = 1       # the first frame only
+        else:
+            self.response_frames_left = None
         if self.tp.transmitting():      # a response the tester gave up on (lost flow control): the
             self.tp.stop_sending()      # newest request wins, as on the ECU
         self.tp.send(resp)
         self.tp.process()
-        if short:
-            self.dev.world.comm_fault(self.dev.name)
-            self.out_frames = self.out_frames[:1]
         await self._flush()
         if reset is not None:           # when == "after": answered, then the unit reboots
             s.power_cycle()
@@ -552,8 +571,9 @@ class SensorSlcanDevice:
 
     async def _periodic(self) -> None:
         n = 0
-        while True:
-            await asyncio.sleep(HEARTBEAT_PERIOD_S)
+        scale = self.world.clock.time_scale
+        while True:     # 100 ms of virtual time (of wall time at time_scale 0)
+            await asyncio.sleep(HEARTBEAT_PERIOD_S / scale if scale > 0 else HEARTBEAT_PERIOD_S)
             n += 1
             frames = [SlcanFrame(HEARTBEAT_ID, self.sensor.unit.heartbeat())]
             if n % round(STORE_STATUS_PERIOD_S / HEARTBEAT_PERIOD_S) == 0:

@@ -255,6 +255,12 @@ def test_host_comm_faults_apply_to_the_sensor(sensor, sim):
     sim.control.set_fault("drop", device="sensor", count=1)
     with pytest.raises(DriverTimeout):
         sensor.identify()
+    sim.control.set_fault("short", device="sensor", count=1)     # identify's reply is 3 CAN frames
+    with pytest.raises(DriverTimeout):
+        sensor.identify()
+    sim.control.set_fault("garbage", device="sensor", count=1)
+    with pytest.raises(DriverTimeout, match="garbled"):
+        sensor.identify()
     assert sensor.identify().serial == SERIAL
 
 
@@ -268,14 +274,15 @@ def test_reset_during_frame_transfer(sensor, sctl):
     assert fr.window_pixels[0].shape == (16, 16)
 
 
-def test_reset_seen_on_heartbeat(sensor, sctl):
+def test_reboot_seen_on_heartbeat(sensor, sctl):
     sensor.wait_heartbeat(2.0)
-    sensor.sensor_status()
+    assert sensor.status()["reboots_seen_on_heartbeat"] == 0
     sctl.call("power_cycle")
     sensor.wait_heartbeat(2.0)
     sensor.wait_heartbeat(2.0)
     st = sensor.status()
-    assert st["heartbeat"]["Session"] == 1
+    assert st["heartbeat"]["Session"] == 1 and st["reboots_seen_on_heartbeat"] == 1
+    assert st["heartbeat_age_s"] < 1.0
 
 
 # --------------------------------------------------------------- upload with a reset at each step
