@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 
 from drivers import registry
-from drivers.errors import CommsError, DriverStateError, DriverTimeout, HardwareFault, ProtocolError
+from drivers.errors import (CommsError, DriverConfigError, DriverStateError, DriverTimeout, HardwareFault,
+                            ProtocolError)
 from tests.drivers.conftest import driver_settings
 
 R_OHM = 12.0       # the simulator's default plate resistance
@@ -145,12 +146,21 @@ def test_scpi_out_of_range_is_protocol_error(sim, ctl):
         assert _heaters(ctl)["1"]["voltage_set_v"] == 0.0
 
 
+def test_rd60xx_value_beyond_unit_rating_is_exception_3(sim, ctl):
+    # the driver allows 80 V, the simulated unit refuses more than 32 V + 10 %: exception 0x03
+    with registry.create("heater", "rd60xx", driver_settings(sim, "rd60xx", voltage_max_v=80.0)) as s:
+        with pytest.raises(ProtocolError, match="0x03") as err:
+            s.set_output(2, 50.0, 1.0)
+        assert err.value.code == 3 and "ch2" in str(err.value)
+        assert _heaters(ctl)["2"]["voltage_set_v"] == 0.0
+
+
 def test_setpoint_beyond_rating_refused_before_sending(supply, ctl):
-    with pytest.raises(Exception, match="voltage_v=99"):
+    with pytest.raises(DriverConfigError, match="voltage_v=99"):
         supply.set_output(1, 99.0, 1.0)
     assert _heaters(ctl)["1"]["voltage_set_v"] == 0.0
 
 
 def test_bad_channel_named(supply):
-    with pytest.raises(Exception, match="no channel 4"):
+    with pytest.raises(DriverConfigError, match="no channel 4"):
         supply.output_off(4)

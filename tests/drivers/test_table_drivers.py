@@ -6,7 +6,8 @@ import math
 
 import pytest
 
-from drivers.errors import CommsError, DriverStateError, DriverTimeout, HardwareFault, ProtocolError
+from drivers.errors import (CommsError, DriverConfigError, DriverStateError, DriverTimeout, HardwareFault,
+                            ProtocolError)
 
 ARCSEC = 1 / 3600
 
@@ -45,7 +46,7 @@ def test_move_before_home_is_refused(table, ctl):
 
 def test_move_outside_travel_range_is_refused_before_sending(table, ctl):
     table.home(5)
-    with pytest.raises(Exception, match="omega_x_deg=120"):
+    with pytest.raises(DriverConfigError, match="omega_x_deg=120"):
         table.move_to(120.0, 0.0)
     assert not ctl.state()["table"]["moving"]
 
