@@ -38,9 +38,11 @@ frame of the next response is sent (a multi-frame response stops after its first
 :class:`SensorFault` kinds: ``drop_frames`` / ``corrupt_frames`` (``count`` frames from the sensor,
 starting after ``after`` frames), ``delay`` (``delay_s`` before the next ``count`` replies),
 ``silent`` (no frames at all), ``adapter_lost`` (the TCP connection is closed), ``reset`` (a power
-cycle when the next request with service id ``sid`` arrives: ``when`` = ``before`` (the request is
-lost) or ``after`` (answered, then reset)), ``power_cut`` (the flash loses power after ``n_byte_ops``
-byte operations during the next request with ``sid`` (default 0x31 commit), then the unit reboots).
+cycle when the next request with service id ``sid`` arrives (after ``skip`` such requests):
+``when`` = ``before`` (the request is lost) or ``after`` (the response is sent, then the unit
+reboots: a multi-frame response gets only its first frame out, a reset mid-response)),
+``power_cut`` (the flash loses power after ``n_byte_ops`` byte operations during the next request
+with ``sid`` (default 0x31 commit; ``cut_mode`` as fwlib's), then the unit reboots).
 """
 from __future__ import annotations
 
@@ -397,8 +399,7 @@ class _Connection:
         reset = self._trigger("reset", sid)
         cut = self._trigger("power_cut", sid)
         if reset is not None and reset.when == "before":
-            s.power_cycle()
-            self.tp.reset()
+            self.reboot()
             return
         wf = self.dev.world.comm_fault(self.dev.name, consume=False)
         if wf is not None and wf.kind == "exception":
@@ -409,8 +410,7 @@ class _Connection:
                 s.unit.cut_power_after(cut.n_byte_ops, mode=cut.cut_mode)
             resp = s.unit.handle(pdu, functional=functional)
             if cut is not None:          # the brown-out reboots the unit; the reply never leaves
-                s.power_cycle()
-                self.tp.reset()
+                self.reboot()
                 return
         if resp is None:
             return
@@ -434,8 +434,14 @@ class _Connection:
         self.tp.process()
         await self._flush()
         if reset is not None:           # when == "after": answered, then the unit reboots
-            s.power_cycle()
-            self.tp.reset()
+            self.reboot()
+
+    def reboot(self) -> None:
+        """The unit power-cycles: firmware state from flash, ISO-TP state and queued frames lost."""
+        self.sensor.power_cycle()
+        self.tp.reset()
+        self.rx.clear()
+        self.out_frames.clear()
 
     def _trigger(self, kind: str, sid):
         entry = self.sensor.fault(kind)
@@ -598,6 +604,7 @@ class SensorSlcanDevice:
             s.power_cycle()
             for c in self._conns:
                 c.tp.reset()
+                c.rx.clear()
             return None
         if op == "set_fault":
             s.set_fault(req["fault"])
