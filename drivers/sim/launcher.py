@@ -47,35 +47,10 @@ class SimHandle:
             raise KeyError(f"no simulated device {name!r} (have: {', '.join(self.endpoints)})") from None
 
     def driver_settings(self, name: str, *, buffered: bool = False) -> tuple[str, str, dict]:
-        """``(role, driver, settings)`` that connect the real driver to simulated device ``name``,
-        e.g. ``("table", "modbus_rtu", {"port": "socket://127.0.0.1:40123", "unit_id": 1})``;
-        pass to ``drivers.registry.create(role, driver, {**settings, **your_extras})``.
-        ``buffered``: serial-style URLs as ``bufsocket://`` (drivers.serial_urls) instead of
-        pyserial's ``socket://``, whose ``in_waiting`` reports at most 1 byte and makes pymodbus'
-        RTU client poll byte by byte (about 25 ms per request instead of about 1 ms)."""
-        ep = dict(self.endpoint(name))
-        if buffered and "url" in ep:
-            ep["url"] = ep["url"].replace("socket://", "bufsocket://", 1)
+        """``(role, driver, settings)`` that connect the real driver to simulated device ``name``;
+        see :func:`driver_settings_for`."""
         opts = next(d.options() for d in self.config.devices if d.name == name)
-        kind = ep["kind"]
-        if kind == "table_modbus_tcp":
-            return "table", "modbus_tcp", {"host": ep["host"], "port": ep["port"],
-                                           "unit_id": opts.get("unit_id", 1),
-                                           "word_order": opts.get("word_order", "big")}
-        if kind == "table_rtu":
-            return "table", "modbus_rtu", {"port": ep["url"], "unit_id": opts.get("unit_id", 1),
-                                           "word_order": opts.get("word_order", "big")}
-        if kind == "table_ascii":
-            return "table", "ascii", {"port": ep["url"]}
-        if kind == "supply_scpi":
-            return "heater", "scpi", {"host": ep["host"], "port": ep["port"]}
-        if kind == "supply_rd60xx":
-            units = opts.get("units", {1: 1, 2: 2, 3: 3})
-            where = ({"port": ep["url"]} if ep.get("framer", "rtu") == "rtu"
-                     else {"host": ep["host"], "tcp_port": ep["port"]})
-            return "heater", "rd60xx", {"units": [{"channel": int(ch), "unit_id": int(u), **where}
-                                                  for u, ch in units.items()]}
-        raise KeyError(f"no real driver known for simulated device kind {kind!r}")
+        return driver_settings_for(self.endpoint(name), opts, buffered=buffered)
 
     def running(self) -> bool:
         return self.process.poll() is None
@@ -144,3 +119,37 @@ def start_simulators(sim_config: SimConfig | dict | None = None) -> SimHandle:
             stream.close()
         raise SimStartError(f"simulator host did not start: {why}")
     return SimHandle(proc, msg["endpoints"], msg["control"], cfg)
+
+
+def driver_settings_for(ep: dict, options: dict | None = None, *, buffered: bool = False
+                        ) -> tuple[str, str, dict]:
+    """``(role, driver, settings)`` for the real driver of a simulated device, from its endpoint
+    (as ``start_simulators`` / ``irhs sim up`` report it) and the device's config options, e.g.
+    ``("table", "modbus_rtu", {"port": "socket://127.0.0.1:40123", "unit_id": 1, ...})``; pass to
+    ``drivers.registry.create(role, driver, {**settings, **your_extras})``.
+    ``buffered``: serial-style URLs as ``bufsocket://`` (drivers.serial_urls) instead of
+    pyserial's ``socket://``, whose ``in_waiting`` reports at most 1 byte and makes pymodbus' RTU
+    client poll byte by byte (about 25 ms per request instead of about 2 ms)."""
+    opts = options or {}
+    ep = dict(ep)
+    if buffered and "url" in ep:
+        ep["url"] = ep["url"].replace("socket://", "bufsocket://", 1)
+    kind = ep["kind"]
+    if kind == "table_modbus_tcp":
+        return "table", "modbus_tcp", {"host": ep["host"], "port": ep["port"],
+                                       "unit_id": opts.get("unit_id", 1),
+                                       "word_order": opts.get("word_order", "big")}
+    if kind == "table_rtu":
+        return "table", "modbus_rtu", {"port": ep["url"], "unit_id": opts.get("unit_id", 1),
+                                       "word_order": opts.get("word_order", "big")}
+    if kind == "table_ascii":
+        return "table", "ascii", {"port": ep["url"]}
+    if kind == "supply_scpi":
+        return "heater", "scpi", {"host": ep["host"], "port": ep["port"]}
+    if kind == "supply_rd60xx":
+        units = opts.get("units", {1: 1, 2: 2, 3: 3})
+        where = ({"port": ep["url"]} if ep.get("framer", "rtu") == "rtu"
+                 else {"host": ep["host"], "tcp_port": ep["port"]})
+        return "heater", "rd60xx", {"units": [{"channel": int(ch), "unit_id": int(u), **where}
+                                              for u, ch in units.items()]}
+    raise KeyError(f"no real driver known for simulated device kind {kind!r}")
