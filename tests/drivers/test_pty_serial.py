@@ -84,3 +84,12 @@ def test_scpi_supply_over_a_pty(bridge, ctl):
         assert ctl.state()["heaters"]["3"]["output_on"]
         assert s.safe_state() == []
         assert not ctl.state()["heaters"]["3"]["output_on"]
+
+
+def test_ascii_table_over_a_pty(bridge, ctl):
+    b = bridge("table_ascii")
+    with registry.create("table", "ascii", {"port": b.path, "baudrate": 115200, "timeout_s": 0.5}) as tb:
+        tb.home(5)
+        tb.move_to(5.0, 355.0)
+        assert tb.wait_in_position(5).omega_z_deg == pytest.approx(355.0, abs=1e-4)
+        assert ctl.table_pose_deg()[1] == pytest.approx(355.0, abs=3 / 3600)
