@@ -26,15 +26,23 @@ SURVEY_POSES = 10         # poses (wide windows, full frames if needed) seeding 
 MIN_ROUGH_POINTS = 18     # fit points needed before the rough model is fitted
 
 
-def steps() -> list[Step]:
+def acquisition_steps() -> list[Step]:
+    """Safe state -> home -> heaters on -> thermal stability -> sweep -> heaters off (calibrate
+    and eol share them)."""
     return [
-        Step("identify", common.step_identify),
         Step("safe_state", common.step_safe_state),
         Step("home", common.step_home),
         Step("heaters_on", common.step_heaters_on),
         Step("thermal_stability", step_thermal),
         Step("sweep", step_sweep),
         Step("heaters_off_after_sweep", common.step_heaters_off),
+    ]
+
+
+def steps() -> list[Step]:
+    return [
+        Step("identify", common.step_identify),
+        *acquisition_steps(),
         Step("calibrate", step_calibrate),
         Step("parameter_limits", step_parameter_limits),
         Step("upload", step_upload),

@@ -17,7 +17,7 @@ from host.calibration.simulation import Extrinsics
 from host.station.engine import Step
 from host.station.record import Outcome
 from sequences import common
-from sequences.calibrate import captured_rows, step_sweep, step_thermal
+from sequences.calibrate import acquisition_steps, captured_rows
 from sequences.common import guess_of, observations_from_rows
 
 NAME = "eol"
@@ -28,12 +28,7 @@ def steps() -> list[Step]:
     return [
         Step("identify", common.step_identify),
         Step("read_block", step_read_block),
-        Step("safe_state", common.step_safe_state),
-        Step("home", common.step_home),
-        Step("heaters_on", common.step_heaters_on),
-        Step("thermal_stability", step_thermal),
-        Step("sweep", step_sweep),
-        Step("heaters_off_after_sweep", common.step_heaters_off),
+        *acquisition_steps(),
         Step("extrinsics", step_extrinsics),
         Step("verify", step_verify),
         common.safe_end_step(),

@@ -208,35 +208,29 @@ class Station:
         return rec
 
     def _reports_of_run(self, rd: RunDir) -> None:
-        formats = self.cfg.station.report_formats
-        if not formats:
-            return
-        try:
-            from reports.generate import render_after_run
-        except ImportError as exc:
-            self.events.emit("warning", f"reports not available: {exc}")
-            return
-        written, problem = render_after_run(rd.path, formats, self.db_path)
-        if problem:
-            self.events.emit("warning", problem)
-        else:
-            self.events.emit("info", f"reports: {', '.join(sorted(written))} in {rd.path}")
+        self._reports("render_after_run", rd.path, self.cfg.station.report_formats, self.db_path,
+                      where=rd.path)
 
     def _reports_of_batch(self, batch_id: str) -> None:
-        formats = [f for f in self.cfg.station.report_formats if f != "ocam"]
-        if not formats:
+        self._reports("render_after_batch", batch_id, self.db_path, self.runs_dir,
+                      [f for f in self.cfg.station.report_formats if f != "ocam"],
+                      where=self.runs_dir / "batches" / batch_id)
+
+    def _reports(self, func: str, *args, where) -> None:
+        """Render reports (reports.generate); a problem is a warning: the run is stored and
+        ``irhs report`` can regenerate them."""
+        if not self.cfg.station.report_formats:
             return
         try:
-            from reports.generate import render_after_batch
+            import reports.generate as gen
         except ImportError as exc:
             self.events.emit("warning", f"reports not available: {exc}")
             return
-        written, problem = render_after_batch(batch_id, self.db_path, self.runs_dir, formats)
+        written, problem = getattr(gen, func)(*args)
         if problem:
             self.events.emit("warning", problem)
         else:
-            self.events.emit("info", f"batch reports: {', '.join(sorted(written))} in "
-                             f"{self.runs_dir / 'batches' / batch_id}")
+            self.events.emit("info", f"reports: {', '.join(sorted(written))} in {where}")
 
     def run_batch(self, sequence: str, serials: list[str], *, operator: str,
                   state: dict | None = None) -> tuple[str, list[RunRecord]]:

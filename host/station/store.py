@@ -312,32 +312,32 @@ class Store:
             return int(cur.lastrowid)
 
     # -- reads
+    def _rows(self, sql: str, *args) -> list[sqlite3.Row]:
+        return self.db.execute(sql, args).fetchall()
+
     def runs_of(self, serial: str) -> list[sqlite3.Row]:
-        return self.db.execute("SELECT * FROM runs WHERE serial=? ORDER BY start_time",
-                               (serial,)).fetchall()
+        return self._rows("SELECT * FROM runs WHERE serial=? ORDER BY start_time", serial)
 
     def run(self, run_id: str) -> sqlite3.Row | None:
-        return self.db.execute("SELECT * FROM runs WHERE run_id=?", (run_id,)).fetchone()
+        return next(iter(self._rows("SELECT * FROM runs WHERE run_id=?", run_id)), None)
 
     def coefficient_sets_of(self, serial: str) -> list[sqlite3.Row]:
-        return self.db.execute("SELECT id, run_id, serial, created, result_sha256, mre_px FROM "
-                               "coefficient_sets WHERE serial=? ORDER BY id", (serial,)).fetchall()
+        return self._rows("SELECT id, run_id, serial, created, result_sha256, mre_px FROM "
+                          "coefficient_sets WHERE serial=? ORDER BY id", serial)
 
     def coefficient_set(self, run_id: str) -> sqlite3.Row | None:
-        return self.db.execute("SELECT * FROM coefficient_sets WHERE run_id=? ORDER BY id DESC",
-                               (run_id,)).fetchone()
+        return next(iter(self._rows("SELECT * FROM coefficient_sets WHERE run_id=? ORDER BY id DESC",
+                                    run_id)), None)
 
     def uploads_of(self, serial: str) -> list[sqlite3.Row]:
-        return self.db.execute("SELECT * FROM uploads WHERE serial=? ORDER BY id", (serial,)).fetchall()
+        return self._rows("SELECT * FROM uploads WHERE serial=? ORDER BY id", serial)
 
     def batch_runs(self, batch_id: str) -> list[sqlite3.Row]:
-        return self.db.execute("SELECT * FROM runs WHERE batch_id=? ORDER BY start_time",
-                               (batch_id,)).fetchall()
+        return self._rows("SELECT * FROM runs WHERE batch_id=? ORDER BY start_time", batch_id)
 
     def batch(self, batch_id: str) -> sqlite3.Row | None:
-        return self.db.execute("SELECT * FROM batches WHERE batch_id=?", (batch_id,)).fetchone()
+        return next(iter(self._rows("SELECT * FROM batches WHERE batch_id=?", batch_id)), None)
 
     def measurements(self, run_id: str) -> list[sqlite3.Row]:
-        return self.db.execute("SELECT * FROM measurements WHERE run_id=? ORDER BY step_idx",
-                               (run_id,)).fetchall()
+        return self._rows("SELECT * FROM measurements WHERE run_id=? ORDER BY step_idx", run_id)
 
