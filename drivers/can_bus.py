@@ -84,6 +84,9 @@ def open_bus(settings: CanBusSettings, *, device: str | None = None):
     except (ValueError, TypeError) as exc:
         raise DriverConfigError(f"CAN adapter {settings.interface}:{settings.channel} refused the "
                                 f"settings: {exc}", device=device) from exc
+    except Exception as exc:  # noqa: BLE001 - vendor back-ends fail in odd ways (kvaser: NameError)
+        raise CommsError(f"cannot open CAN adapter {settings.interface}:{settings.channel}: "
+                         f"{type(exc).__name__}: {exc}", device=device) from exc
 
 
 def fd_dlc_size(n_bytes: int) -> int:

@@ -123,3 +123,24 @@ def test_python_can_slcan_over_tcp(scheme):
     finally:
         bus.shutdown()
         peer.close()
+
+
+def test_same_settings_open_other_interfaces():
+    """The bus factory is generic python-can: the in-process virtual bus carries a frame, and a
+    missing adapter or vendor library is a CommsError naming it, not a crash."""
+    import can
+
+    from drivers.errors import CommsError
+
+    a = open_bus(CanBusSettings(interface="virtual", channel="irhs-test", options={"receive_own_messages": False}))
+    b = open_bus(CanBusSettings(interface="virtual", channel="irhs-test"))
+    try:
+        a.send(can.Message(arbitration_id=0x740, data=b"\x02\x10\x03", is_extended_id=False))
+        msg = b.recv(1.0)
+        assert msg is not None and msg.arbitration_id == 0x740 and bytes(msg.data) == b"\x02\x10\x03"
+    finally:
+        a.shutdown()
+        b.shutdown()
+    for interface, channel in (("socketcan", "irhs_no_such_if0"), ("kvaser", "0")):
+        with pytest.raises((CommsError, DriverConfigError), match=interface):
+            open_bus(CanBusSettings(interface=interface, channel=channel))

@@ -302,7 +302,8 @@ RESET_STEPS = [
 ]
 #: flash byte operations before the power cut during the commit: inside the erase, inside the
 #: program, around the commit mark, after the commit (then the reboot finds the new block)
-POWER_CUTS = [0, 1, 2000, 4095, 4096, 4097, 4150, 4290, 4296, 4300, 20000]
+POWER_CUTS = [(0, 0), (1, 0), (2000, 0), (4095, 0), (4096, 0), (4097, 0), (4150, 0), (4150, 2),
+              (4290, 0), (4295, 2), (4296, 0), (4298, 3), (4300, 0), (20000, 0)]
 
 
 @pytest.fixture
@@ -334,17 +335,18 @@ def test_upload_with_reset_at_each_step(sensor, sctl, old_block, label, sid, ski
     _check_outcome(sensor, out, old_block, new)
 
 
-@pytest.mark.parametrize("n_byte_ops", POWER_CUTS)
-def test_upload_with_power_cut_during_commit(sensor, sctl, old_block, n_byte_ops):
-    new = block_for(SERIAL, f"run-cut-{n_byte_ops}", u0=197.5)
-    sctl.call("set_fault", fault={"kind": "power_cut", "n_byte_ops": n_byte_ops})
+@pytest.mark.parametrize("n_byte_ops,cut_mode", POWER_CUTS, ids=[f"{n}-mode{m}" for n, m in POWER_CUTS])
+def test_upload_with_power_cut_during_commit(sensor, sctl, old_block, n_byte_ops, cut_mode):
+    new = block_for(SERIAL, f"run-cut-{n_byte_ops}-{cut_mode}", u0=197.5)
+    sctl.call("set_fault", fault={"kind": "power_cut", "n_byte_ops": n_byte_ops, "cut_mode": cut_mode})
     out = sensor.upload_block(new)
     assert out.reset_during == "commit"
+    print(f"power cut after {n_byte_ops} byte ops (mode {cut_mode}): unit kept the {out.kept} block")
     _check_outcome(sensor, out, old_block, new)
-    if n_byte_ops <= 4096:
-        assert out.kept == "old"
-    if n_byte_ops >= 20000:
-        assert out.kept == "new"
+    # PROTOCOL.md section 2: erase the 4096-byte sector, program header (12) + block + CRC (4), then
+    # the 4-byte commit mark last; only a complete mark makes the new slot valid
+    commit_byte_ops = 4096 + 12 + len(new) + 4 + 4
+    assert out.kept == ("new" if n_byte_ops >= commit_byte_ops else "old")
 
 
 def test_step_methods_raise_sensor_reset(sensor, sctl):
