@@ -415,3 +415,48 @@ def test_session_timeout_while_the_table_moves(sensor, sim):
     sim.control.advance(6.0)
     assert sensor.capture([Window(0, 0, 8, 8)]).window_pixels[0].shape == (8, 8)
     assert sensor.session() == "extended"
+
+
+# ------------------------------------------------------------------- simulator options (no host)
+def test_sensor_options_are_validated_by_the_sim_config():
+    from pydantic import ValidationError
+
+    from drivers.sim.config import SimConfig
+
+    with pytest.raises(ValidationError, match="serial"):
+        SimConfig.model_validate({"devices": [{"kind": "sensor_slcan", "name": "s", "serial": "X" * 17}]})
+    with pytest.raises(ValidationError, match="sid"):
+        SimConfig.model_validate({"devices": [{"kind": "sensor_slcan", "name": "s",
+                                               "faults": [{"kind": "reset"}]}]})
+    with pytest.raises(ValidationError, match="fd: true"):
+        SimConfig.model_validate({"devices": [{"kind": "sensor_slcan", "name": "s", "data_bitrate": 2000000}]})
+
+
+def test_unit_truth_seeded_or_explicit():
+    from host.calibration.models import TABLE2_TRUE_INTRINSICS
+    from drivers.sim.sensor_slcan import SensorSlcanOptions, unit_truth
+
+    m1, e1 = unit_truth(SensorSlcanOptions(seed=1))
+    m1b, _ = unit_truth(SensorSlcanOptions(seed=1))
+    m2, e2 = unit_truth(SensorSlcanOptions(seed=2))
+    assert m1 == m1b and m1 != m2 and e1.phi_deg != e2.phi_deg
+    assert abs(m1.u0 - TABLE2_TRUE_INTRINSICS.u0) <= 3 and abs(m1.k - TABLE2_TRUE_INTRINSICS.k) <= 0.003
+    m0, e0 = unit_truth(SensorSlcanOptions(spread=0))
+    assert m0.params.tolist() == TABLE2_TRUE_INTRINSICS.params.tolist()
+    mx, ex = unit_truth(SensorSlcanOptions(intrinsics={"u0": 190, "v0": 140, "k": 1.0, "s": 0.0, "a": [130.0, -0.002]},
+                                           mount={"camera_xyz": [0, 0, 1], "alpha_deg": 1, "beta_deg": 2,
+                                                  "phi_deg": 179}))
+    assert (mx.u0, mx.order, ex.alpha_deg, ex.phi_deg) == (190.0, 2, 1.0, 179.0)
+
+
+def test_faults_from_the_config_apply_at_start(tmp_path):
+    dev = {"kind": "sensor_slcan", "name": "s", "serial": "IRHS-CFG-01", "heartbeat": False,
+           "faults": [{"kind": "reset", "sid": 0x2E, "when": "before"}]}
+    with start_simulators({"time_scale": 0, "devices": [dev]}) as s:
+        ep = s.endpoint("s")
+        with registry.create("sensor", "uds_can", {"interface": "slcan", "channel": ep["url"],
+                                                   "key_source": "demo", "p2_timeout_s": P2_S}) as drv:
+            drv.enter_session("programming")
+            drv.unlock()
+            with pytest.raises(SensorReset, match="staged block write"):
+                drv.write_staged_block(block_for("IRHS-CFG-01", "cfg"))
