@@ -44,9 +44,32 @@ _StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
                               _StrictLoader.construct_mapping)
 
 
+def _check_duplicates(node, path: str, trail: str = "") -> None:
+    """Walk the composed node tree: a key given twice in one mapping is an error naming its full
+    key path (the constructor below would only know the key)."""
+    if isinstance(node, yaml.MappingNode):
+        seen: dict = {}
+        for key_node, value_node in node.value:
+            key = key_node.value if isinstance(key_node, yaml.ScalarNode) else None
+            where = f"{trail}.{key}" if trail else str(key)
+            if key is not None and key in seen:
+                raise ConfigError(f"duplicate key {key!r} (first defined on line {seen[key]})",
+                                  path=path, line=key_node.start_mark.line + 1, field=where)
+            if key is not None:
+                seen[key] = key_node.start_mark.line + 1
+            _check_duplicates(value_node, path, where)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            _check_duplicates(item, path, f"{trail}[{i}]")
+
+
 def load_yaml(text: str, path: str = "<yaml>"):
     """Parse YAML text strictly. Raises ConfigError naming the file and line on any problem."""
     loader_cls = type("_Loader", (_StrictLoader,), {"source_path": str(path)})
+    try:
+        _check_duplicates(yaml.compose(text, Loader=yaml.SafeLoader), str(path))
+    except yaml.YAMLError:
+        pass  # reported with its line by the full load below
     loader = loader_cls(text)
     try:
         return loader.get_single_data()

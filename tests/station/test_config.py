@@ -14,7 +14,7 @@ BASE = open("station_config/sim.yaml").read()
 @pytest.mark.parametrize("path", ["station_config/sim.yaml",
                                   "station_config/bench_rtu_scpi_socketcan.yaml"])
 def test_shipped_configs_load(path):
-    c = load_config(path, check_drivers=False).config
+    c = load_config(path).config       # driver names and settings checked too
     plan = c.pose_plan
     assert len(plan.omega_x.values()) * len(plan.omega_z.values()) == 684
     assert [t.target for t in c.targets] == [1, 2, 3]
@@ -22,7 +22,7 @@ def test_shipped_configs_load(path):
 
 CASES = {
     "duplicate": (BASE.replace("  window_s: 60\n", "  window_s: 60\n  window_s: 70\n"),
-                  ["x.yaml:", "duplicate key 'window_s'", "first defined on line"]),
+                  ["x.yaml:", "thermal.window_s", "duplicate key 'window_s'", "first defined on line"]),
     "unknown": (BASE.replace("  window_s: 60\n", "  window_s: 60\n  windw: 3\n"),
                 ["x.yaml:", "thermal.windw", "unknown key", "3"]),
     "type": (BASE.replace("  window_s: 60\n", "  window_s: sixty\n"),
@@ -43,6 +43,18 @@ CASES = {
                ["supply 'supply9' is not one of"]),
     "enum": (BASE.replace("  method: default\n", "  method: magic\n"),
              ["detection.method", "'magic'"]),
+    "driver_name": (BASE.replace("    driver: modbus_tcp\n", "    driver: modbus_udp\n"),
+                    ["hardware.table.driver", "'modbus_udp'", "unknown table driver"]),
+    "driver_settings": (BASE.replace("settings: {host: 127.0.0.1, port: 0}\n  heaters:",
+                                     "settings: {host: 127.0.0.1, port: 99999}\n  heaters:"),
+                        ["hardware.table.settings.port", "99999"]),
+    "driver_settings_unknown": (BASE.replace("bitrate: 1000000, key_source: demo}",
+                                             "bitrate: 1000000, key_source: demo, baud: 3}"),
+                                ["hardware.sensor.settings.baud", "unknown key"]),
+    "sim_device": (BASE.replace("    sim_device: unit1\n", "    sim_device: unit9\n"),
+                   ["hardware.sensor.sim_device", "'unit9'", "no simulated device"]),
+    "sim_section": (BASE.replace("  time_scale: 0 ", "  time_scale: -1 "),
+                    ["simulator.time_scale", "-1"]),
 }
 
 
@@ -50,7 +62,7 @@ CASES = {
 def test_config_errors_name_file_key_value(kind):
     text, needles = CASES[kind]
     with pytest.raises(ConfigError) as ei:
-        parse_config(text, "station_config/x.yaml", check_drivers=False)
+        parse_config(text, "station_config/x.yaml")
     msg = str(ei.value)
     for n in needles:
         assert n in msg, (n, msg)
@@ -64,7 +76,7 @@ def test_error_gives_line_of_the_key():
     assert f"c.yaml:{line}" in str(ei.value)
 
 
-@pytest.mark.parametrize("kind", ["duplicate", "unknown", "type", "range", "yaml"])
+@pytest.mark.parametrize("kind", ["duplicate", "unknown", "type", "range", "yaml", "driver_settings"])
 def test_cli_exits_2_on_bad_config(tmp_path, kind):
     p = tmp_path / "bad.yaml"
     p.write_text(CASES[kind][0])
