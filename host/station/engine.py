@@ -108,8 +108,10 @@ class StepContext:
         # a retried step records each measurement once (the last attempt's value)
         self.step.measurements = [x for x in self.step.measurements if x.name != name] + [m]
         tag = m.outcome.value + (" (marginal)" if m.marginal else "")
-        val = "None" if m.value is None else f"{m.value:.6g}"
-        self.emit("measurement", f"  {name} = {val} {m.units} [{m.low}, {m.high}] {tag}",
+        val = "no value" if m.value is None else f"{m.value:.6g}"
+        lo = "" if m.low is None else f"{m.low:g}"
+        hi = "" if m.high is None else f"{m.high:g}"
+        self.emit("measurement", f"  {name} = {val} {m.units}  limits [{lo}..{hi}]  {tag}",
                   measurement=m.model_dump(mode="json"))
         return m
 

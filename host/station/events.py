@@ -31,6 +31,7 @@ class EventLog:
         self._progress_t0: dict[str, tuple[float, int]] = {}
         self._last_progress_print = 0.0
         self._progress_open = False
+        self._progress_step: dict[str, int] = {}
 
     def attach(self, path: Path, run_id: str) -> None:
         """Start writing to ``path`` (append: a resumed run continues its log)."""
@@ -38,6 +39,8 @@ class EventLog:
             self.detach_locked()
             self._file = open(path, "a", encoding="utf-8")
             self.run_id = run_id
+            self._progress_t0.clear()          # progress bars and ETAs are per run
+            self._progress_step.clear()
 
     def detach_locked(self):
         if self._file is not None:
@@ -86,7 +89,11 @@ class EventLog:
             self._progress_open = done < total
             if not self._progress_open:
                 print(file=self.terminal, flush=True)
-        elif done == total or done % max(total // 10, 1) == 0:
+            return
+        # a log file or a pipe: one line per 10 % step (and the last), never the same twice
+        step = int(10 * done / total)
+        if step > self._progress_step.get(name, -1):
+            self._progress_step[name] = step
             print(line, file=self.terminal, flush=True)
 
     def _end_progress_line(self):
