@@ -291,7 +291,8 @@ class CanSensor(SensorUnderTest):
                "exception_on_unexpected_response": True, "use_server_timing": False,
                "p2_timeout": s.p2_timeout_s, "p2_star_timeout": s.request_timeout_s,
                "request_timeout": s.request_timeout_s, "data_identifiers": did_codecs(),
-               "server_address_format": 32, "server_memorysize_format": 32}
+               "server_address_format": 32, "server_memorysize_format": 32,
+               "logger_name": self.name}      # udsoncan logs to "UdsClient[<name>]"
         self._client = Client(conn, config=cfg)
         try:
             self._client.open()
@@ -680,23 +681,24 @@ class CanSensor(SensorUnderTest):
             return UploadOutcome(kept, state, reset_during=exc.during)
 
     # -- on-board camera model ----------------------------------------------------------------
+    def _points_routine(self, rid: int, points, n_in: int, n_out: int, what: str):
+        """Run a reprojection routine on (N, n_in) f64 points, MAX_POINTS per request -> (N, n_out)."""
+        pts = np.asarray(points, float).reshape(-1, n_in)
+        out = [np.zeros((0, n_out))]
+        for i in range(0, len(pts), MAX_POINTS):
+            part = pts[i:i + MAX_POINTS]
+            rec = self._routine(rid, bytes([len(part)]) + part.astype("<f8").tobytes(), what)
+            if len(rec) != 1 + 8 * n_out * len(part) or rec[0] != len(part):
+                raise CommsError(f"{what}: status record of {len(rec)} bytes for {len(part)} points",
+                                 device=self.name)
+            out.append(np.frombuffer(rec[1:], "<f8").reshape(-1, n_out))
+        return np.concatenate(out)
+
     def cam2world(self, pixels_uv):
-        uv = np.asarray(pixels_uv, float).reshape(-1, 2)
-        out = []
-        for i in range(0, len(uv), MAX_POINTS):
-            part = uv[i:i + MAX_POINTS]
-            rec = self._routine(RID_CAM2WORLD, bytes([len(part)]) + part.astype("<f8").tobytes(), "cam2world")
-            out.append(np.frombuffer(rec[1:1 + 24 * len(part)], "<f8").reshape(-1, 3))
-        return np.concatenate(out) if out else np.zeros((0, 3))
+        return self._points_routine(RID_CAM2WORLD, pixels_uv, 2, 3, "cam2world")
 
     def world2cam(self, rays_xyz):
-        xyz = np.asarray(rays_xyz, float).reshape(-1, 3)
-        out = []
-        for i in range(0, len(xyz), MAX_POINTS):
-            part = xyz[i:i + MAX_POINTS]
-            rec = self._routine(RID_WORLD2CAM, bytes([len(part)]) + part.astype("<f8").tobytes(), "world2cam")
-            out.append(np.frombuffer(rec[1:1 + 16 * len(part)], "<f8").reshape(-1, 2))
-        return np.concatenate(out) if out else np.zeros((0, 2))
+        return self._points_routine(RID_WORLD2CAM, rays_xyz, 3, 2, "world2cam")
 
     # -- status frames, reset, safe state -----------------------------------------------------
     def status(self) -> dict:

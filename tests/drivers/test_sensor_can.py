@@ -456,6 +456,11 @@ def test_faults_from_the_config_apply_at_start(tmp_path):
         ep = s.endpoint("s")
         with registry.create("sensor", "uds_can", {"interface": "slcan", "channel": ep["url"],
                                                    "key_source": "demo", "p2_timeout_s": P2_S}) as drv:
+            st = drv.parameter_state()             # a fresh unit: no block yet
+            assert st.status is StoreStatus.UNCALIBRATED and st.active_crc32 is None
+            with pytest.raises(ProtocolError) as e:
+                drv.cam2world([[100.0, 100.0]])
+            assert e.value.code == 0x22
             drv.enter_session("programming")
             drv.unlock()
             with pytest.raises(SensorReset, match="staged block write"):
