@@ -277,6 +277,7 @@ class CanSensor(SensorUnderTest):
             self._db = cantools.database.load_file(s.dbc_path)
         except (OSError, cantools.database.errors.Error) as exc:
             raise DriverConfigError(f"cannot load the sensor DBC {s.dbc_path}: {exc}", device=self.name) from exc
+        self._bus_error, self._corrupt_frames = None, 0
         self._bus = open_bus(s, device=self.name)
         brs = bool(s.fd and s.data_bitrate and s.data_bitrate != s.bitrate)
         params = {"stmin": 0, "blocksize": 0, "tx_padding": 0xCC, "tx_data_length": 64 if s.fd else 8,

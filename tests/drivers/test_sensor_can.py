@@ -243,8 +243,9 @@ def test_adapter_lost_is_a_comms_error(sim, sctl):
         with pytest.raises(CommsError) as e:
             drv.identify()
         assert not isinstance(e.value, DriverTimeout) or "adapter" in str(e.value)
-    with make_sensor(sim) as again:                  # a new connection: the unit is fine
-        assert again.identify().serial == SERIAL
+        assert drv.safe_state()                      # reported, not raised
+    with drv:                                        # reconnect the same driver: the unit is fine
+        assert drv.identify().serial == SERIAL
 
 
 def test_host_comm_faults_apply_to_the_sensor(sensor, sim):
