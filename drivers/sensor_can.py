@@ -49,7 +49,8 @@ log = logging.getLogger(__name__)
 DEMO_KEY = b"irhs-demo-secret-not-for-flight!"
 DEFAULT_KEY_STORE = "~/.config/irhs/keys.json"
 KEY_STORE_ENV = "IRHS_KEY_STORE"
-DBC_PATH = Path(__file__).resolve().parent.parent / "firmware" / "irhs_sensor.dbc"
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DBC_PATH = REPO_ROOT / "firmware" / "irhs_sensor.dbc"
 
 SESSIONS = {"default": 0x01, "programming": 0x02, "extended": 0x03}
 SESSION_NAMES = {v: k for k, v in SESSIONS.items()}
@@ -507,6 +508,9 @@ class CanSensor(SensorUnderTest):
             return DEMO_KEY
         serial = (self._identity or self.identify()).serial
         path = Path(os.path.expanduser(s.key_store_path or os.environ.get(KEY_STORE_ENV) or DEFAULT_KEY_STORE))
+        if path.resolve().is_relative_to(REPO_ROOT):
+            raise DriverConfigError(f"key store {path} is inside the repository ({REPO_ROOT}): unit "
+                                    f"secrets must be kept outside it", device=self.name)
         try:
             doc = json.loads(path.read_text(encoding="utf-8"))
         except FileNotFoundError:

@@ -170,6 +170,12 @@ def test_key_store_outside_the_repository(sim, tmp_path, sctl):
         store.write_text(json.dumps({SERIAL: b"irhs-demo-secret-not-for-flight!".hex()}))
         drv.unlock()
         assert drv.sensor_status().security_unlocked
+    from drivers.sensor_can import REPO_ROOT
+
+    inside = make_sensor(sim, key_source="store", key_store_path=str(REPO_ROOT / "station_config" / "keys.json"))
+    with inside:
+        with pytest.raises(DriverConfigError, match="inside the repository"):
+            inside.unlock()
 
 
 def test_upload_commit_readback_and_onboard_model(sensor):
