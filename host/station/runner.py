@@ -112,7 +112,7 @@ class Station:
             self.hw.table, self.hw.supplies, emit=self.events.emit,
             max_heater_on_time_s=th.max_heater_on_time_s, heartbeat_timeout_s=sf.heartbeat_timeout_s,
             period_s=sf.watchdog_period_s, action_timeout_s=sf.teardown_timeout_s,
-            backup=backup_factory(self.cfg, self.endpoints))
+            backup=backup_factory(self.cfg, self.endpoints), on_time_clock=self.clock.now_s)
         # the safe state at start-up, before anything else
         problems = self.safety.safe_state("station start-up")
         if problems:

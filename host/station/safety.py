@@ -68,7 +68,8 @@ class SafetyController:
     def __init__(self, table, supplies: dict, *, emit: Callable = None,
                  max_heater_on_time_s: float = 4 * 3600.0, heartbeat_timeout_s: float = 120.0,
                  period_s: float = 0.5, action_timeout_s: float = 10.0,
-                 backup: Callable[[], tuple] | None = None):
+                 backup: Callable[[], tuple] | None = None,
+                 on_time_clock: Callable[[], float] | None = None):
         self.table = table
         self.supplies = dict(supplies)
         self.emit = emit or (lambda kind, message="", **d: None)
@@ -77,6 +78,9 @@ class SafetyController:
         self.period_s = period_s
         self.action_timeout_s = action_timeout_s
         self._backup_factory = backup
+        #: the clock of the heater on-time: the hardware's time (the simulators' virtual clock
+        #: on a simulated station); heartbeats and step deadlines are host wall time
+        self._on_clock = on_time_clock or time.monotonic
         self._backup = None
         self._lock = threading.RLock()
         self._heaters_on_since: float | None = None
@@ -96,7 +100,7 @@ class SafetyController:
         """Call right before switching any heater output on (starts the on-time clock)."""
         with self._lock:
             if self._heaters_on_since is None:
-                self._heaters_on_since = time.monotonic()
+                self._heaters_on_since = self._on_clock()
             self._last_heartbeat = time.monotonic()
 
     @property
@@ -105,7 +109,7 @@ class SafetyController:
 
     def heater_on_time_s(self) -> float:
         t0 = self._heaters_on_since
-        return 0.0 if t0 is None else time.monotonic() - t0
+        return 0.0 if t0 is None else self._on_clock() - t0
 
     def heartbeat(self) -> None:
         self._last_heartbeat = time.monotonic()
@@ -233,9 +237,14 @@ class SafetyController:
             hb = self._last_heartbeat
         if dl is not None and now > dl[2]:
             return f"step {dl[0]!r} exceeded its timeout of {dl[1]:g} s", StepTimeout
-        if on_since is not None and now - on_since > self.max_heater_on_time_s:
-            return (f"heaters on for {now - on_since:.0f} s, over the maximum on-time of "
-                    f"{self.max_heater_on_time_s:g} s"), WatchdogTrip
+        if on_since is not None:
+            try:
+                on_s = self._on_clock() - on_since
+            except Exception:  # noqa: BLE001 - the clock's link is down: judge by wall time
+                on_s = 0.0
+            if on_s > self.max_heater_on_time_s:
+                return (f"heaters on for {on_s:.0f} s, over the maximum on-time of "
+                        f"{self.max_heater_on_time_s:g} s"), WatchdogTrip
         if on_since is not None and now - hb > self.heartbeat_timeout_s:
             return (f"no heartbeat from the sequence for {now - hb:.0f} s with heaters on "
                     f"(hung driver call?)"), WatchdogTrip

@@ -253,3 +253,15 @@ def test_watchdog_switches_heaters_off_during_a_hung_table_call(station, sims):
     assert i_off < i_end                                   # before the sweep got control back
     assert_sim_safe(sims.control)
     _assert_journal_complete(st, rec)
+
+
+def test_maximum_heater_on_time_on_the_hardware_clock(station, sims):
+    """A heater that never stabilises with a thermal timeout longer than the allowed on-time:
+    the watchdog ends it at the maximum on-time (the simulators' clock) and switches off."""
+    st = station(thermal={"timeout_s": 3000, "max_heater_on_time_s": 600})
+    st.log.on("step_start", lambda d: d.get("step") == "thermal_stability",
+              lambda: sims.control.set_fault("never_stable", target=1))
+    rec = _run(st)
+    assert rec.outcome is Outcome.ERROR
+    assert "maximum on-time of 600 s" in rec.step("thermal_stability").message
+    assert_sim_safe(sims.control)
