@@ -83,8 +83,6 @@ def run(args) -> int:
             rec = st.run_unit(args.sequence, serials[0] if serials else "", operator=args.operator,
                               resume=args.resume, state=state)
             records = [rec]
-            if serials and rec.dut_id != serials[0]:
-                raise InputError("that run is of another unit", field="--serial", value=serials[0])
         else:
             _, records = st.run_batch(args.sequence, serials, operator=args.operator, state=state)
         runs_dir = st.runs_dir

@@ -175,6 +175,9 @@ class Station:
         if resume:
             rd = RunDir.open(self.runs_dir, resume)
             rec = rd.load_record()
+            if serial and serial != rec.dut_id:
+                raise InputError(f"run {resume} is of unit {rec.dut_id!r}", field="--serial",
+                                 value=serial)
             if rec.outcome is not None:
                 raise InputError(f"run already finished ({rec.outcome.value}); nothing to resume",
                                  field="--resume", value=resume)
