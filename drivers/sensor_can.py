@@ -11,7 +11,8 @@ The bus comes from explicit settings only (:mod:`drivers.can_bus`, no ``~/can.co
 driver runs on socketcan, pcan, kvaser or slcan (the simulator: ``channel: socket://127.0.0.1:PORT``).
 
 Unit secrets live in a key store OUTSIDE the repository: a JSON file ``{"SERIAL": "<64 hex digits>"}``
-at ``key_store_path``, else ``$IRHS_KEY_STORE``, else ``~/.config/irhs/keys.json``. Simulated units
+at ``key_store_path``, else ``$IRHS_KEY_STORE``, else ``~/.config/irhs/keys.json`` (a path inside the
+repository is refused); ``{"units": {...}}`` is accepted too. Simulated units
 use the documented demo key (``key_source: demo``); never configure that for a flight unit.
 
 Errors: a negative response -> :class:`ProtocolError` (``code`` = NRC, its name in the message); no
