@@ -1,0 +1,96 @@
+"""The results store: transactions leave no half rows; the run directory's durable writes."""
+import sqlite3
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from drivers.interfaces import Frame, Window
+from host.station.engine import new_record
+from host.station.record import Outcome, StepRecord, evaluate, now_iso
+from host.station.store import RunDir, Store
+
+
+def _record(run_id="R1", serial="SN1"):
+    rec = new_record(run_id=run_id, serial=serial, station_id="S", sequence="calibrate",
+                     operator="op", batch_id=None, config_path="c.yaml", config_sha256="00")
+    rec.outcome = Outcome.PASS
+    for i in range(3):
+        rec.steps.append(StepRecord(name=f"s{i}", outcome=Outcome.PASS, start_time=now_iso(),
+                                    measurements=[evaluate(f"m{i}", 0.1, units="px", high=1)]))
+    return rec
+
+
+class _FailingDb:
+    """A connection that fails on the n-th INSERT INTO steps (a crash in mid-transaction)."""
+
+    def __init__(self, db):
+        self._db = db
+
+    def execute(self, sql, *a):
+        if sql.startswith("INSERT INTO steps") and a and a[0][1] == 2:
+            raise sqlite3.OperationalError("disk I/O error (injected)")
+        return self._db.execute(sql, *a)
+
+    def __getattr__(self, name):
+        return getattr(self._db, name)
+
+
+def test_a_failed_write_leaves_no_half_run(tmp_path):
+    s = Store(tmp_path / "db.sqlite")
+    real = s.db
+    s.db = _FailingDb(real)
+    with pytest.raises(sqlite3.OperationalError):
+        s.save_run(_record(), tmp_path)
+    s.db = real
+    assert s.run("R1") is None
+    assert real.execute("SELECT COUNT(*) FROM steps").fetchone()[0] == 0
+    assert real.execute("SELECT COUNT(*) FROM measurements").fetchone()[0] == 0
+    assert real.execute("SELECT COUNT(*) FROM units").fetchone()[0] == 0
+    s.save_run(_record(), tmp_path)              # the same write succeeds afterwards, once
+    s.save_run(_record(), tmp_path)              # and re-saving replaces, never duplicates
+    assert real.execute("SELECT COUNT(*) FROM steps").fetchone()[0] == 3
+    assert [r["name"] for r in s.measurements("R1")] == ["m0", "m1", "m2"]
+    assert s.measurements("R1")[0]["high"] == 1.0 and s.measurements("R1")[0]["units"] == "px"
+    s.close()
+
+
+def test_frames_are_lossless_and_indexed(tmp_path):
+    rd = RunDir.create(tmp_path, "R1", "x: 1\n")
+    full = np.random.default_rng(1).integers(0, 1 << 14, (288, 384)).astype(np.uint16)
+    rel = rd.save_frame(7, Frame(1, 0.0, full), "fit")
+    w = [Window(10, 20, 24, 24), Window(100, 50, 24, 24)]
+    px = [full[20:44, 10:34], full[50:74, 100:124]]
+    rel2 = rd.save_frame(8, Frame(2, 0.0, None, w, px), "holdout")
+    z = np.load(tmp_path / "R1" / rel)
+    assert z["full"].dtype == np.uint16 and np.array_equal(z["full"], full)
+    z2 = np.load(tmp_path / "R1" / rel2)
+    assert np.array_equal(z2["win_1"], px[1]) and z2["windows"].tolist()[1] == [100, 50, 24, 24]
+    idx = (tmp_path / "R1" / "frames" / "index.csv").read_text().splitlines()
+    assert idx[0] == "pose,kind,file,sha256" and idx[1].startswith("7,fit,frames/0007.npz,")
+
+
+def test_journal_survives_a_torn_last_line(tmp_path):
+    rd = RunDir.create(tmp_path, "R1", "x: 1\n")
+    rd.journal("pose_captured", pose=1, seq=0, set="fit", rows=[[1, 40.0, 0.0, 1, 10.0, 20.0]])
+    with open(rd.file("journal.jsonl"), "a") as f:
+        f.write('{"kind": "pose_captured", "pose": 2, "se')       # the crash tore this one
+    assert list(rd.captured_poses()) == [1]
+    rd.rewrite_obs_from_journal()
+    assert rd.file("observations.csv").read_text().splitlines()[1:] == ["1,40.0,0.0,1,10.0,20.0"]
+
+
+def test_history_cli_errors(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "host.cli", "history", "SN1", "--database",
+                        str(tmp_path / "none.sqlite")], capture_output=True, text=True)
+    assert r.returncode == 2 and "no results database" in r.stderr
+    s = Store(tmp_path / "db.sqlite")
+    s.save_run(_record(), tmp_path)
+    s.close()
+    r = subprocess.run([sys.executable, "-m", "host.cli", "history", "SN9", "--database",
+                        str(tmp_path / "db.sqlite")], capture_output=True, text=True)
+    assert r.returncode == 1 and "no runs" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "host.cli", "history", "SN1", "--database",
+                        str(tmp_path / "db.sqlite"), "--json"], capture_output=True, text=True)
+    assert r.returncode == 0 and '"outcome": "PASS"' in r.stdout
