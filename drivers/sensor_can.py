@@ -266,6 +266,7 @@ class CanSensor(SensorUnderTest):
         self._corrupt_frames = 0
         self._session = SESSIONS["default"]
         self._identity: SensorIdentity | None = None
+        self._info: SensorInfo | None = None
 
     # -- lifecycle -----------------------------------------------------------------------------
     def _open(self) -> None:
@@ -548,16 +549,17 @@ class CanSensor(SensorUnderTest):
                                                 for w in wins)
         if self._session == SESSIONS["default"]:
             self.enter_session("extended")
-        try:
-            status = self._routine(RID_CAPTURE, options, "capture")
-        except ProtocolError as exc:
-            if exc.code not in (0x22, 0x7F):
-                raise
-            # a reboot, the session's S3 timeout (the table moved for > 5 s), or an upload left
-            # active by a failed readout: re-enter the session (ends any upload) and capture again
-            self._raise_if_rebooted("capture", exc)
-            self.enter_session("extended" if self._session == SESSIONS["default"] else SESSION_NAMES[self._session])
-            status = self._routine(RID_CAPTURE, options, "capture")
+        with self._reset_guard("capture"):
+            try:
+                status = self._routine(RID_CAPTURE, options, "capture")
+            except ProtocolError as exc:
+                if exc.code not in (0x22, 0x7F):
+                    raise
+                # a reboot, the session's S3 timeout (the table moved for > 5 s), or an upload left
+                # active by a failed readout: re-enter the session (ends any upload), capture again
+                self._raise_if_rebooted("capture", exc)
+                self.enter_session(SESSION_NAMES[self._session])
+                status = self._routine(RID_CAPTURE, options, "capture")
         frame_id, ts_ms, total, n_echo = struct.unpack("<IIIB", status[:13])
         try:
             data = self._read_frame(total)
@@ -578,7 +580,7 @@ class CanSensor(SensorUnderTest):
         return Frame(frame_id=frame_id, timestamp_s=ts_ms / 1000.0, windows=wins, window_pixels=out)
 
     def _frame_size(self, total: int) -> tuple[int, int]:
-        if not hasattr(self, "_info"):
+        if self._info is None:
             self._info = self.sensor_info()
         w, h = self._info.width, self._info.height
         if 2 * w * h != total:

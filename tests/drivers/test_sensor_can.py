@@ -281,6 +281,14 @@ def test_reset_during_frame_transfer(sensor, sctl):
     assert fr.window_pixels[0].shape == (16, 16)
 
 
+def test_reset_at_capture_request(sensor, sctl):
+    sensor.capture([Window(0, 0, 8, 8)])
+    sctl.call("set_fault", fault={"kind": "reset", "sid": 0x31})
+    with pytest.raises(SensorReset, match="during capture"):
+        sensor.capture([Window(0, 0, 8, 8)])
+    assert sensor.capture([Window(0, 0, 8, 8)]).window_pixels[0].shape == (8, 8)
+
+
 def test_reboot_seen_on_heartbeat(sensor, sctl):
     sensor.wait_heartbeat(2.0)
     assert sensor.status()["reboots_seen_on_heartbeat"] == 0
