@@ -290,5 +290,9 @@ class SensorUnderTest(Driver):
     def world2cam(self, rays_xyz) -> "object":
         """(N,3) camera-frame vectors -> (N,2) pixels computed by the unit with its ACTIVE block."""
 
+    def status(self) -> dict:
+        """What the unit broadcasts (e.g. the decoded heartbeat and store-status frames); {} if none."""
+        return {}
+
     def safe_state(self) -> list[str]:
         return []
