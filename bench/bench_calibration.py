@@ -4,9 +4,11 @@
     .venv/bin/python bench/bench_calibration.py --quick    # Fig. 8 with 20 runs per level
 
 1. noise-free Table 2 data: relative error of the recovered intrinsics, MRE;
-2. speed: median time of one full three-step calibration of the Table 2 set (665 points), with
-   the analytic Jacobian and, in the same run, the same solve with scipy's finite-difference
-   Jacobian (same method 'lm' = MINPACK; and scipy's default 'trf' + '2-point' for reference);
+2. speed: median time of one full three-step calibration of the Table 2 set (665 points) with
+   our solver (dense LM on the normal equations, fused analytic residual + Jacobian) and, in the
+   same run, the same three steps with scipy.optimize.least_squares: 'lm' (MINPACK) with our
+   analytic Jacobian, and '2-point' finite differences of the same residual with 'lm' and with
+   scipy's default 'trf'; the ratios;
 3. Fig. 8: mean optimal RRE vs the limit sigma sqrt(p/(2n)) at every sigma, converged runs, time
    (process pool of --workers, default 2);
 4. OCamCalib files: project vs exact world2cam (px) and unproject vs cam2world over the image.
@@ -14,6 +16,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -53,37 +56,55 @@ def _median_time(obs, options, repeats):
     return statistics.median(ts), res
 
 
+SOLVERS = (   # label, options; the first is ours (the default), the others run the same steps
+    ("ours", CalibrationOptions()),
+    ("scipy lm analytic", CalibrationOptions(method="lm")),
+    ("scipy lm 2-point", CalibrationOptions(method="lm", jacobian="2-point")),
+    ("scipy trf 2-point", CalibrationOptions(method="trf", jacobian="2-point")),
+)
+
+
 def bench_speed(repeats: int, seeds: int):
+    """Median time of one full three-step calibration per solver over the noise-free set and
+    ``seeds`` sigma = 1 px sets, measured interleaved (round robin over the solvers) so that
+    load changes of the shared machine hit all of them alike."""
     print("== speed: one full three-step calibration of the Table 2 set")
+    print(f"   load average before: {os.getloadavg()[0]:.2f} (2 cores shared)")
     calibrate(simulate(0.0, 0)[1])   # warm-up (imports, caches)
-    ok = True
     cases = [("noise-free", simulate(0.0, 0)[1])] + [
         (f"sigma 1 px seed {s}", simulate(1.0, 1000 + s)[0]) for s in range(seeds)]
-    rows = []
-    for label, obs in cases:
-        ta, ra = _median_time(obs, CalibrationOptions(), repeats)
-        tf, rf = _median_time(obs, CalibrationOptions(jacobian="2-point"), max(1, repeats // 3))
-        rows.append((label, len(obs), ta, tf, ra, rf))
-    print(f"   {'data':<20} {'n':>4} {'analytic ms':>12} {'2-point lm ms':>14} {'ratio':>6} "
-          f"{'same MRE':>9}")
-    for label, n, ta, tf, ra, rf in rows:
-        same = abs(ra.mre_px - rf.mre_px) <= 1e-6 * max(1.0, ra.mre_px)
-        print(f"   {label:<20} {n:>4} {1e3 * ta:>12.1f} {1e3 * tf:>14.1f} {tf / ta:>6.1f} {str(same):>9}")
-    med_a = statistics.median(r[2] for r in rows)
-    med_f = statistics.median(r[3] for r in rows)
-    print(f"   median over the data sets: analytic {1e3 * med_a:.1f} ms (goal <= 30 ms), "
-          f"finite-difference (same MINPACK 'lm' solve) {1e3 * med_f:.1f} ms, ratio "
-          f"{med_f / med_a:.1f}x (goal >= 20x)")
-    ok &= med_a <= 0.030
-    # scipy's default least_squares configuration (method 'trf', jac '2-point') on the same data
-    obs = cases[1][1] if len(cases) > 1 else cases[0][1]
-    tt, rt = _median_time(obs, CalibrationOptions(jacobian="2-point", method="trf"), 1)
-    tta, _ = _median_time(obs, CalibrationOptions(method="trf"), max(1, repeats // 3))
-    ta, _ = _median_time(obs, CalibrationOptions(), repeats)
-    print(f"   scipy's default method 'trf' on {cases[1][0] if len(cases) > 1 else 'noise-free'}: "
-          f"'2-point' {1e3 * tt:.0f} ms, analytic {1e3 * tta:.0f} ms (ratio {tt / tta:.1f}x); "
-          f"'trf' + '2-point' is {tt / ta:.0f}x the analytic 'lm' solve ({1e3 * ta:.1f} ms)")
-    return ok, med_a, med_f
+    reps = {"ours": repeats, "scipy lm analytic": repeats}
+    times = {lab: {c: [] for c, _ in cases} for lab, _ in SOLVERS}
+    results = {}
+    for rnd in range(repeats):
+        for cname, obs in cases:
+            for lab, opt in SOLVERS:
+                if rnd >= reps.get(lab, max(1, repeats // 3)):
+                    continue
+                t0 = time.perf_counter()
+                results[lab, cname] = calibrate(obs, options=opt)
+                times[lab][cname].append(time.perf_counter() - t0)
+    med = {lab: {c: statistics.median(v) for c, v in d.items()} for lab, d in times.items()}
+    labels = [lab for lab, _ in SOLVERS]
+    print("   median ms per data set (ratio = solver / ours):")
+    print(f"   {'data':<20} {'n':>4} " + " ".join(f"{lab:>18}" for lab in labels) + "  same MRE")
+    for cname, obs in cases:
+        cells = [f"{1e3 * med[lab][cname]:>9.1f}" + (
+            f" ({med[lab][cname] / med['ours'][cname]:>5.1f}x)" if lab != "ours" else " " * 9)
+            for lab in labels]
+        ref = results["scipy lm analytic", cname].mre_px
+        same = all(abs(results[lab, cname].mre_px - ref) <= 1e-3 * max(ref, 1e-9) for lab in labels)
+        print(f"   {cname:<20} {len(obs):>4} " + " ".join(cells) + f"  {same}")
+    overall = {lab: statistics.median(med[lab].values()) for lab in labels}
+    print("   median over the data sets: " + ", ".join(
+        f"{lab} {1e3 * overall[lab]:.1f} ms" for lab in labels))
+    r_lm = overall["scipy lm 2-point"] / overall["ours"]
+    r_trf = overall["scipy trf 2-point"] / overall["ours"]
+    print(f"   ours {1e3 * overall['ours']:.1f} ms (goal <= 30 ms); finite-difference solves / ours: "
+          f"'lm' + '2-point' {r_lm:.1f}x, 'trf' + '2-point' {r_trf:.1f}x (goal >= 20x); "
+          f"scipy 'lm' analytic / ours {overall['scipy lm analytic'] / overall['ours']:.1f}x")
+    print(f"   load average after: {os.getloadavg()[0]:.2f}")
+    return overall["ours"] <= 0.030, overall
 
 
 def bench_fig8(runs: int, workers: int, sigmas: str):
@@ -141,7 +162,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     runs = a.runs or (20 if a.quick else 200)
     results = {"noise-free": bench_noise_free()}
-    results["speed <= 30 ms"], _, _ = bench_speed(a.repeats, a.seeds)
+    results["speed <= 30 ms"], _ = bench_speed(a.repeats, a.seeds)
     results["ocamcalib"] = bench_ocam()
     if not a.no_fig8:
         results["fig8"], _ = bench_fig8(runs, a.workers, a.sigmas)

@@ -5,10 +5,12 @@ Step 2: linear fit of a0, a2..aN to rho / tan(theta) = P(rho) with rho = f theta
 Step 3: Levenberg-Marquardt on the polynomial model over Eq. 19's parameters (k = 1, s = 0 start).
 
 B_Z_D1 is fixed (default 10) to fix the scale. Residuals are (u_hat - u, v_hat - v) per point; the
-cost J of Eq. 15 is their sum of squares. Jacobians are analytic: the camera model's d uv/dX and
-d uv/d intrinsics (implicit function theorem for the polynomial root) chained with d X_C/d extrinsics
-of Eq. 3. scipy.optimize.least_squares does the solving ('lm' = MINPACK for plain least squares,
-'trf' with a robust loss when one is asked for).
+cost J of Eq. 15 is their sum of squares. Jacobians are analytic: d uv/dX and d uv/d intrinsics
+(implicit function theorem for the polynomial root) chained with d X_C/d extrinsics of Eq. 3, in
+one fused vectorised pass with the residuals (:class:`_Problem`). Plain least squares is solved by
+our dense Levenberg-Marquardt on the 22 x 22 normal equations (:mod:`host.calibration.lm`, the
+default) or by scipy.optimize.least_squares ('lm' = MINPACK, the reference; 'trf', always used
+with a robust loss).
 
 Beyond the paper: an optional robust loss with an outlier report (outliers are then dropped and the
 inliers re-solved by plain least squares), and model-order selection of N by held-out poses
@@ -22,28 +24,34 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from host.calibration.geometry import OFFSET_FORMS, R_C_P, R_P_B
-from host.calibration.models import EquidistantModel, ScaramuzzaModel
+from host.calibration.lm import levenberg_marquardt
+from host.calibration.models import EquidistantModel, ScaramuzzaModel, branch_end
 from host.calibration.simulation import CalibrationGuess, Extrinsics, Observations
 from host.errors import InputError
 
 RHO_SCALE_PX = 100.0   # internal scaling of the polynomial coefficients: b_i = a_i * R^(i-1)
 ROBUST_LOSSES = ("soft_l1", "huber", "cauchy", "arctan")
+METHODS = ("dense", "lm", "trf")
+JACOBIANS = ("analytic", "2-point", "2-point-model")
 
 
 @dataclass(frozen=True)
 class CalibrationOptions:
     """How to calibrate. ``order`` is N of Eq. 11 (a0, a2..aN); ``fixed_z1`` the value of B_Z_D1;
-    ``jacobian`` "analytic" or a scipy finite-difference scheme ("2-point", for comparison);
-    ``method`` scipy's "lm" (MINPACK, default) or "trf" for plain least squares (a robust loss
-    always uses "trf");
+    ``jacobian`` "analytic", or scipy's "2-point" finite differences (for comparison) of our
+    fused residual ("2-point") or of the residual computed through the public model API
+    ("2-point-model"); finite differences always use scipy (method "dense" then means "lm");
+    ``method`` "dense" (default: our Levenberg-Marquardt on the normal equations,
+    :mod:`host.calibration.lm`), scipy's "lm" (MINPACK, the reference) or "trf" for plain least
+    squares (a robust loss always uses scipy's "trf");
     ``robust_loss`` one of ROBUST_LOSSES or None (plain least squares, the paper's);
     ``robust_scale_px`` the loss's soft threshold in step 3 (step 1: ``robust_scale_step1_px``,
     larger because the ideal model does not fit exactly); points whose residual exceeds
     ``outlier_sigma`` robust standard deviations (1.4826 MAD) are reported as outliers and,
     with ``refit_inliers``, dropped before a final plain least-squares solve.
     ``select_order``: choose N by held-out poses among ``order_candidates`` (see select_order).
-    Tolerances are MINPACK's: ``gtol`` bounds the cosine between the residual vector and every
-    Jacobian column. 3e-4 is ~90x below the 1/sqrt(2n) of a random direction: it stops once the
+    Tolerances mean MINPACK's tests with either LM solver: ``gtol`` bounds the cosine between the
+    residual vector and every Jacobian column. 3e-4 is ~90x below the 1/sqrt(2n) of a random direction: it stops once the
     remaining gain along any parameter is ~1e-7 of the cost, far below the noise, instead of
     crawling along the long, nearly flat valleys of the target distances / camera offset
     (noise-free data never meet it: they stop on ``xtol`` at machine precision)."""
@@ -52,7 +60,7 @@ class CalibrationOptions:
     offset_form: str = "printed"
     fixed_z1: float = 10.0
     jacobian: str = "analytic"
-    method: str = "lm"
+    method: str = "dense"
     robust_loss: str | None = None
     robust_scale_px: float = 1.0
     robust_scale_step1_px: float = 10.0
@@ -164,35 +172,72 @@ def _rot(axis, w):
     return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _drot(axis, w):
-    """d R(axis, w) / dw for the printed matrices of Eqs. 4-5."""
-    c, s = np.cos(w), np.sin(w)
-    if axis == "x":
-        return np.array([[0, 0, 0], [0, -s, c], [0, -c, -s]])
-    if axis == "y":
-        return np.array([[-s, 0, -c], [0, 0, 0], [c, 0, -s]])
-    return np.array([[-s, c, 0], [-c, -s, 0], [0, 0, 0]])
+class _Geometry:
+    """What both steps share for one observation set: the rows sorted by target (so every
+    target's Jacobian columns are nonzero on one contiguous block of rows), the table rotations
+    R_P^B of each row and the map B (3n, 3K) with X_P = B @ targets."""
+
+    def __init__(self, obs: Observations, n_targets: int):
+        tgt = np.asarray(obs.target_idx0, int)
+        self.order = np.argsort(tgt, kind="stable")          # internal row i = input row order[i]
+        self.inverse = np.argsort(self.order)
+        self.n, self.K = len(tgt), n_targets
+        tgt_s = tgt[self.order]
+        self.bounds = np.searchsorted(tgt_s, np.arange(n_targets + 1))
+        Rpb = R_P_B(np.asarray(obs.omega_x_deg)[self.order], np.asarray(obs.omega_z_deg)[self.order])
+        self.RpbT = np.ascontiguousarray(Rpb.transpose(1, 2, 0))    # [l, j, i] = Rpb_i[l, j]
+        B = np.zeros((3, self.n, 3 * n_targets))
+        for k in range(n_targets):
+            a, b = self.bounds[k], self.bounds[k + 1]
+            B[:, a:b, 3 * k:3 * k + 3] = self.RpbT[:, :, a:b].transpose(0, 2, 1)
+        self.B = B.reshape(3 * self.n, 3 * n_targets)
+        self.uv_t = np.ascontiguousarray(np.asarray(obs.uv, float)[self.order].T)   # (2, n)
 
 
 class _Problem:
     """Residuals and analytic Jacobian of one step over the shared parameter layout:
-    [targets (3K without B_Z_D1), alpha, beta, phi (rad), offset (3), intrinsics...]."""
+    [targets (3K without B_Z_D1), alpha, beta, phi (rad), offset (3), intrinsics...].
+
+    One fused, vectorised pass: :meth:`residual` computes the residuals and keeps its intermediate
+    products (camera-frame points, rho, the field angle); :meth:`jacobian_t` builds J^T (P, 2n)
+    from them into a preallocated buffer whose constant entries (zeros, the u0/v0 columns) are
+    written once. Internally points are sorted by target (see :class:`_Geometry`); residuals and
+    J rows are [u of every point, v of every point] in that order (contiguous writes);
+    :meth:`residual_px` / :meth:`evaluate` give the input order. The polynomial root rho of every ray starts from the previous evaluation's rho
+    (warm start) or a theta(rho) table, Newton polishes it, and it is checked to lie on the
+    model's first increasing branch of theta(rho) (else it restarts from the table).
+    Intrinsics: ideal [u0, v0, f_px]; polynomial [u0, v0, k, s, b0, b2..bN], b_i = a_i R^(i-1),
+    R = RHO_SCALE_PX."""
+
+    _LUT_N = 257
 
     def __init__(self, obs: Observations, n_targets: int, offset_form: str, z1: float,
-                 kind: str, order: int, width: int, height: int):
+                 kind: str, order: int, width: int, height: int, geometry: _Geometry | None = None):
         self.obs, self.K, self.form, self.z1 = obs, n_targets, offset_form, z1
         self.kind, self.order, self.width, self.height = kind, order, width, height
-        self.n = len(obs)
-        self.Rpb = R_P_B(obs.omega_x_deg, obs.omega_z_deg)                  # (n,3,3)
-        self.tgt = np.asarray(obs.target_idx0, int)
-        self.uv_obs = np.asarray(obs.uv, float)
+        geo = self.geo = _Geometry(obs, n_targets) if geometry is None else geometry
+        n = self.n = len(obs)
         self.n_ext = 3 * n_targets - 1 + 6
         self.n_int = 3 if kind == "ideal" else 4 + order
         self.nx = self.n_ext + self.n_int
+        self._o = 3 * n_targets - 1
         self._free_cols = np.delete(np.arange(3 * n_targets), 2)           # drop B_Z_D1
-        self._rows = np.arange(self.n)
-        self._cache_x = None
         self._pscale = RHO_SCALE_PX ** np.array([1.0] + [1.0 - i for i in range(2, order + 1)])  # da/db
+        self._powers = [0] + list(range(2, order + 1))
+        self._tg = np.empty(3 * n_targets)
+        self._tg[2] = z1
+        # (column, row slice, component j) of every free target coordinate
+        self._tg_blocks = [(c, slice(geo.bounds[f // 3], geo.bounds[f // 3 + 1]), f % 3)
+                           for c, f in enumerate(self._free_cols)]
+        self._JT = np.zeros((self.nx, 2, n))
+        self._JT[self.n_ext, 0] = 1.0
+        self._JT[self.n_ext + 1, 1] = 1.0
+        self._JX = np.empty((2, 3, n))
+        self._res = np.empty((2, n))
+        self._state = None
+        self._rho_prev = None
+        self._rho_max = 4.0 * float(np.hypot(width, height))      # as the models' tables
+        self._lut_unit = np.linspace(0.0, 1.0, self._LUT_N)
         self.jac_costs: list = []
 
     # -- packing
@@ -222,81 +267,272 @@ class _Problem:
                                    self.width, self.height)
         return ex, intr
 
+    # -- the polynomial root
+    def _rho(self, c_full, theta, cot):
+        """Smallest positive root rho of rho cot(theta) - P(rho) = 0 for every ray
+        (the end of the first increasing branch of theta(rho) for rays past the model's field)
+        and the mask of rays inside the field."""
+        g = self._lut_unit * branch_end(c_full, self._rho_max)            # the models' branch
+        th_g = np.arctan2(g, _horner(g, c_full.tolist()))
+        inc = th_g[1:] > th_g[:-1]                   # round-off at the very end of the branch
+        stop = self._LUT_N - 1 if inc.all() else int(np.argmin(inc))
+        th_end, rho_end = th_g[stop], g[stop]
+        ok = theta <= th_end
+        all_ok = bool(ok.all())
+        c_full = c_full.tolist()
+        dc = [i * ci for i, ci in enumerate(c_full)][1:]
+        tol = 1e-13 * (1.0 + rho_end)
+        rho = self._rho_prev
+        fresh = rho is None or len(rho) != len(theta)
+        rho = np.interp(theta, th_g[:stop + 1], g[:stop + 1]) if fresh else rho.copy()
+        for _attempt in range(2):
+            converged = False
+            for it in range(_NEWTON_MAX_STEPS):
+                P, dP = _horner2(rho, c_full, dc)
+                step = rho * cot
+                step -= P
+                dP -= cot
+                step /= dP                     # = -(F / F'), F = rho cot(theta) - P(rho)
+                if not all_ok:
+                    step[~ok] = 0.0
+                rho += step
+                if it >= 1 and not np.max(np.abs(step)) > tol:      # NaN: not converged
+                    converged = True
+                    break
+            # the right root: on the first increasing branch [0, rho_end], converged
+            good = ok & (rho >= 0.0) & (rho <= rho_end)
+            if converged and bool((good | ~ok).all()):
+                break
+            if fresh:
+                break
+            rho = np.interp(theta, th_g[:stop + 1], g[:stop + 1])
+            fresh = True
+        if not all_ok:
+            rho[~ok] = rho_end
+        self._rho_prev = rho
+        return rho, ok
+
     # -- evaluation
+    def residual(self, x):
+        """Residuals (2n,) (model - measured: all u, then all v; rows sorted by target) at
+        ``x``; keeps the state for :meth:`jacobian_t`. Returns an internal buffer."""
+        o = self._o
+        al, be, ph = x[o:o + 3]
+        t = x[o + 3:o + 6]
+        Ry, Rx, Rz = _rot("y", be), _rot("x", al), _rot("z", ph)
+        RxRz = Rx @ Rz
+        Rcp = Ry @ RxRz
+        tg = self._tg
+        tg[self._free_cols] = x[:o]
+        XP = (self.geo.B @ tg).reshape(3, self.n)                             # (3, n)
+        Y = XP - t[:, None] if self.form == "correct" else XP
+        Xc = Rcp @ Y
+        if self.form == "printed":
+            Xc -= t[:, None]
+        xx, yy, zz = Xc
+        r = np.hypot(xx, yy)
+        theta = np.arctan2(r, zz)
+        inv_r = 1.0 / np.maximum(r, 1e-300)
+        cx, sy = xx * inv_r, yy * inv_r
+        ip = x[self.n_ext:]
+        u0, v0 = ip[0], ip[1]
+        if self.kind == "ideal":
+            k, s = 1.0, 0.0
+            rho = ip[2] * theta
+            c_full = _ok = None
+        else:
+            k, s = ip[2], ip[3]
+            c_full = np.zeros(self.order + 1)
+            c_full[self._powers] = ip[4:] * self._pscale
+            rho, _ok = self._rho(c_full, theta, zz * inv_r)
+        vp = rho * sy
+        up = rho * cx
+        res = self._res
+        obs = self.geo.uv_t
+        ru = res[0]
+        np.multiply(up, k, out=ru)
+        if s != 0.0:
+            ru += s * vp
+        ru += u0
+        ru -= obs[0]
+        np.subtract(vp + v0, obs[1], out=res[1])
+        out = res.reshape(-1)
+        bad = None
+        self.all_imaged = c_full is None or _ok.all()
+        if not np.isfinite(out.sum()):   # keep residuals finite (never happens near a solution)
+            bad = ~np.isfinite(res).all(0)
+            res[:, bad] = 1e3 + np.array([[u0], [v0]]) - obs[:, bad]
+            self.all_imaged = False
+        self._state = (x.copy(), Ry, Rx, Rz, RxRz, Rcp, Y, Xc, r, theta, inv_r, cx, sy, rho,
+                       up, vp, k, s, c_full, bad)
+        return out
+
+    def jacobian_t(self, x):
+        """J^T (P, 2n) at ``x`` from the state of ``residual(x)`` (evaluated first when it is not
+        the latest call). Returns an internal buffer."""
+        if self._state is None or not np.array_equal(self._state[0], x):
+            self.residual(x)
+        (_, Ry, Rx, Rz, RxRz, Rcp, Y, Xc, r, theta, inv_r, cx, sy, rho, up, vp, k, s, c_full,
+         bad) = self._state
+        o, JT, ni = self._o, self._JT, self.n_ext
+        zz = Xc[2]
+        if c_full is None:                                 # ideal: rho = f theta
+            f = x[ni + 2]
+            inv_n2 = 1.0 / (r * r + zz * zz)
+            drho_dr, drho_dz = f * zz * inv_n2, -f * r * inv_n2
+            np.multiply(theta, cx, out=JT[ni + 2, 0])
+            np.multiply(theta, sy, out=JT[ni + 2, 1])
+        else:                                              # implicit function theorem on
+            cl = c_full.tolist()                           # G = rho z - P(rho) r
+            P, dP = _horner2(rho, cl, [i * ci for i, ci in enumerate(cl)][1:])
+            iD = 1.0 / (zz - dP * r)
+            drho_dr, drho_dz = P * iD, -rho * iD
+            JT[ni + 2, 0] = up
+            JT[ni + 3, 0] = vp
+            wi = r * iD * RHO_SCALE_PX                     # d rho / d b_i = r rho^i R^(1-i) / D
+            rho_s = rho * (1.0 / RHO_SCALE_PX)
+            prev = 0
+            for j, pw in enumerate(self._powers):
+                for _ in range(pw - prev):
+                    wi = wi * rho_s
+                prev = pw
+                wy = wi * sy
+                col = JT[ni + 4 + j]
+                np.multiply(wi, cx, out=col[0])
+                if k != 1.0:
+                    col[0] *= k
+                if s != 0.0:
+                    col[0] += s * wy
+                col[1] = wy
+        q = rho * inv_r
+        a = drho_dr - q
+        acx, asy = a * cx, a * sy
+        JX = self._JX                     # d uv / d Xc: image-plane rows, then [[k, s], [0, 1]]
+        np.multiply(acx, sy, out=JX[1, 0])
+        np.multiply(asy, sy, out=JX[1, 1])
+        JX[1, 1] += q
+        np.multiply(drho_dz, sy, out=JX[1, 2])
+        np.multiply(acx, cx, out=JX[0, 0])
+        JX[0, 0] += q
+        JX[0, 1] = JX[1, 0]
+        np.multiply(drho_dz, cx, out=JX[0, 2])
+        if k != 1.0 or s != 0.0:
+            JX[0] *= k
+            JX[0] += s * JX[1]
+        G = np.matmul(Rcp.T, JX)                         # [c, l, i] = sum_m JX[c,m,i] Rcp[m,l]
+        # targets: d uv / d T = (JX Rcp) Rpb_i on each target's own block of rows
+        RpbT = self.geo.RpbT
+        H = G[:, 0, None, :] * RpbT[0]
+        H += G[:, 1, None, :] * RpbT[1]
+        H += G[:, 2, None, :] * RpbT[2]                                        # (2, 3, n)
+        for c, rows, j in self._tg_blocks:
+            JT[c, :, rows] = H[:, j, rows]
+        # angles: dXc/dangle = dR Y
+        # d R(axis, w)/dw = R(axis, w) K_axis: dRcp/d(alpha, beta, phi) = L_a K_a R_a
+        dR = np.matmul(np.matmul(np.stack([Ry @ Rx, Ry, Rcp]), _K_XYZ), np.stack([Rz, RxRz, _I3]))
+        dX = np.matmul(dR, Y)                                                  # (3 angles, 3, n)
+        JT[o:o + 3] = np.einsum("cmi,ami->aci", JX, dX)
+        # offset: -I (printed) or -Rcp (correct)
+        np.negative((JX if self.form == "printed" else G).transpose(1, 0, 2), out=JT[o + 3:o + 6])
+        if bad is not None:
+            JT[:, :, bad] = 0.0
+            JT[ni, 0, bad] = 1.0
+            JT[ni + 1, 1, bad] = 1.0
+        return JT.reshape(self.nx, 2 * self.n)
+
+    def field_angles(self, x):
+        """Field angles (rad) of the rows' camera-frame points at ``x`` (internal row order)."""
+        self.residual(x)
+        return self._state[9].copy()
+
+    def residual_px(self, x):
+        """Residuals (n, 2) at ``x`` in the input row order."""
+        return self.residual(x).reshape(2, -1).T[self.geo.inverse]
+
     def residual_only(self, x):
-        """Residuals without the Jacobian (for scipy's finite-difference comparison)."""
+        """Residuals as a fresh array (for scipy's finite-difference comparison)."""
+        return self.residual(x).copy()
+
+    def residual_model_api(self, x):
+        """The same residuals computed through the public model API (Extrinsics, Eq. 3, the
+        model's ``project``), as a user of scipy with a numerical Jacobian would write them
+        (the finite-difference baseline ``jacobian="2-point-model"``)."""
         ex, intr = self.unpack(x)
-        Xc = _points_in_camera_rpb(ex, self.Rpb, self.tgt)
+        geo = self.geo
+        tgt = np.asarray(self.obs.target_idx0, int)[geo.order]
+        Xc = _points_in_camera_rpb(ex, geo.RpbT.transpose(2, 0, 1), tgt)
         if self.kind == "ideal":
             uv = intr.project(Xc)[0]
         else:
             uv = intr.project_jac(Xc, jac=False, clamp=True)[0]
         uv = np.where(np.isfinite(uv), uv, np.array([intr.u0, intr.v0]) + 1e3)
-        return (uv - self.uv_obs).ravel()
+        return (uv.T - geo.uv_t).ravel()
 
     def evaluate(self, x):
-        if self._cache_x is not None and np.array_equal(x, self._cache_x):
-            return self._cache
-        o = 3 * self.K - 1
-        al, be, ph = x[o:o + 3]
-        t = x[o + 3:o + 6]
-        Ry, Rx, Rz = _rot("y", be), _rot("x", al), _rot("z", ph)
-        Rcp = Ry @ Rx @ Rz
-        tg = np.empty(3 * self.K)
-        tg[self._free_cols] = x[:o]
-        tg[2] = self.z1
-        X_D = tg.reshape(self.K, 3)[self.tgt]
-        X_P = np.einsum("nij,nj->ni", self.Rpb, X_D)
-        Y = X_P - t if self.form == "correct" else X_P
-        Xc = Y @ Rcp.T
-        if self.form == "printed":
-            Xc = Xc - t
-        ex, intr = self.unpack(x)
-        if self.kind == "ideal":
-            uv, valid, J_X, J_p = intr.project_jac(Xc)
-        else:
-            uv, valid, J_X, J_p = intr.project_jac(Xc, clamp=True)
-            J_p[:, :, 4:] *= self._pscale
-        bad = ~np.isfinite(uv).all(-1)
-        if bad.any():   # keep residuals finite (never happens near a solution)
-            uv[bad] = np.array([intr.u0, intr.v0]) + 1e3
-            J_X[bad] = 0.0
-            J_p[bad] = 0.0
-        # d uv / d extrinsics: targets (J_X Rcp Rpb into each row's own target columns),
-        # angles (J_X dR Y), offset (-J_X or -J_X Rcp)
-        J = np.empty((self.n, 2, self.nx))
-        J_t = np.matmul(J_X @ Rcp, self.Rpb)                                    # (n,2,3)
-        full = np.zeros((self.n, 2, self.K, 3))
-        full[self._rows, :, self.tgt, :] = J_t
-        J[:, :, :o] = full.reshape(self.n, 2, 3 * self.K)[:, :, self._free_cols]
-        dX = np.empty((self.n, 3, 3))
-        for a, dR in enumerate((Ry @ _drot("x", al) @ Rz, _drot("y", be) @ Rx @ Rz,
-                                Ry @ Rx @ _drot("z", ph))):
-            dX[:, :, a] = Y @ dR.T
-        J[:, :, o:o + 3] = np.matmul(J_X, dX)
-        J[:, :, o + 3:o + 6] = -(J_X if self.form == "printed" else J_X @ Rcp)
-        J[:, :, self.n_ext:] = J_p
-        r = (uv - self.uv_obs).ravel()
-        self._cache_x, self._cache = x.copy(), (r, J.reshape(2 * self.n, self.nx), Xc, uv)
-        return self._cache
+        """(residuals (2n,), J (2n, P) (internal row order), camera-frame points (n, 3) and
+        model pixels (n, 2) in the input row order) at ``x``."""
+        r = self.residual(x).copy()
+        J = self.jacobian_t(x).T.copy()
+        inv = self.geo.inverse
+        Xc = self._state[7].T[inv].copy()
+        return r, J, Xc, r.reshape(2, -1).T[inv] + np.asarray(self.obs.uv, float)
 
     def fun(self, x):
-        return self.evaluate(x)[0].copy()      # copies: MINPACK works on its arrays in place
+        return self.residual(x).copy()      # copies: MINPACK works on its arrays in place
 
     def jac(self, x):
-        r, J = self.evaluate(x)[:2]
+        if self._state is None or not np.array_equal(self._state[0], x):
+            self.residual(x)
+        r = self._res.reshape(-1)
         self.jac_costs.append(float(r @ r))
-        return J.copy()
+        return self.jacobian_t(x).T.copy()
+
+
+_NEWTON_MAX_STEPS = 10
+_I3 = np.eye(3)
+# R(axis, w)^-1 dR(axis, w)/dw for the printed matrices of Eqs. 4-5 (x, y, z)
+_K_XYZ = np.array([[[0, 0, 0], [0, 0, 1], [0, -1, 0]],
+                   [[0, 0, -1], [0, 0, 0], [1, 0, 0]],
+                   [[0, 1, 0], [-1, 0, 0], [0, 0, 0]]], float)
+
+
+def _horner(x, c):
+    """P(x) for ascending coefficients c (a list of floats; zero coefficients skipped), in as
+    few array operations as possible (the arrays are short: call overhead dominates)."""
+    if len(c) == 1:
+        return np.full_like(x, c[0])
+    p = x * c[-1]
+    if c[-2] != 0.0:
+        p += c[-2]
+    for ci in c[-3::-1]:
+        p *= x
+        if ci != 0.0:
+            p += ci
+    return p
+
+
+def _horner2(x, c, dc):
+    """(P(x), P'(x)) for ascending coefficients c and dc = those of P' (lists of floats)."""
+    return _horner(x, c), _horner(x, dc)
 
 
 def _solve(prob: _Problem, x0, opt: CalibrationOptions, loss=None, f_scale=1.0):
+    """One least-squares step: our dense LM (default), or scipy's least_squares ('lm' = MINPACK,
+    'trf'; always for a robust loss or a finite-difference Jacobian). Returns (result with x,
+    success, message, nfev, njev; cost at every accepted iterate)."""
     prob.jac_costs = []
+    prob._rho_prev = None
     analytic = opt.jacobian == "analytic"
-    jac = prob.jac if analytic else opt.jacobian
-    fun = prob.fun if analytic else prob.residual_only
+    if loss is None and analytic and opt.method == "dense":
+        res = levenberg_marquardt(prob.residual, prob.jacobian_t, x0, ftol=opt.ftol,
+                                  xtol=opt.xtol, gtol=opt.gtol, max_nfev=opt.max_nfev)
+        return res, list(res.cost_history)
+    jac = prob.jac if analytic else "2-point"
+    fun = prob.fun if analytic else (prob.residual_model_api if opt.jacobian == "2-point-model"
+                                     else prob.residual_only)
     # max_nfev counts Jacobian evaluations too for finite differences: scale it alike
     nfev = opt.max_nfev if analytic else opt.max_nfev * (prob.nx + 1)
-    if loss is None and opt.method == "lm":
+    if loss is None and opt.method in ("lm", "dense"):
         res = least_squares(fun, x0, jac=jac, method="lm", x_scale="jac", ftol=opt.ftol,
                             xtol=opt.xtol, gtol=opt.gtol, max_nfev=nfev)
     else:   # trf's gtol is on the scaled gradient norm, not a cosine: keep it tight
@@ -346,8 +582,7 @@ def check_observations(obs: Observations, n_targets: int, order: int) -> None:
 
 
 def _check_rank(prob: _Problem, x, what: str):
-    J = prob.jac(x)
-    prob.jac_costs = []
+    J = prob.jacobian_t(x).T
     norms = np.linalg.norm(J, axis=0)
     if np.any(norms == 0) or not np.all(np.isfinite(J)):
         raise InputError(f"degenerate pose set: some parameters are not observed ({what})",
@@ -438,8 +673,10 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
         raise InputError(f"must be one of {OFFSET_FORMS}", field="offset_form", value=opt.offset_form)
     if opt.robust_loss is not None and opt.robust_loss not in ROBUST_LOSSES:
         raise InputError(f"must be one of {ROBUST_LOSSES}", field="robust_loss", value=opt.robust_loss)
-    if opt.method not in ("lm", "trf"):
-        raise InputError("must be 'lm' or 'trf'", field="method", value=opt.method)
+    if opt.jacobian not in JACOBIANS:
+        raise InputError(f"must be one of {JACOBIANS}", field="jacobian", value=opt.jacobian)
+    if opt.method not in METHODS:
+        raise InputError(f"must be one of {METHODS}", field="method", value=opt.method)
     if opt.order < 2:
         raise InputError("polynomial order N must be >= 2", field="order", value=opt.order)
     targets0 = np.asarray(guess.targets, float)
@@ -457,7 +694,8 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
     W, H = int(guess.width), int(guess.height)
 
     # step 1: ideal model
-    p1 = _Problem(observations, K, opt.offset_form, opt.fixed_z1, "ideal", opt.order, W, H)
+    geo = _Geometry(observations, K)
+    p1 = _Problem(observations, K, opt.offset_form, opt.fixed_z1, "ideal", opt.order, W, H, geo)
     x1 = p1.pack(ex0, EquidistantModel(guess.u0, guess.v0, guess.f_px, W, H))
     _check_rank(p1, _generic_point(p1, x1), "step 1")
     loss = opt.robust_loss
@@ -465,18 +703,17 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
     ex1, ideal = p1.unpack(res1.x)
 
     # step 2: polynomial from the ideal model over the observed field
-    Xc1 = p1.evaluate(res1.x)[2]
-    th = np.arctan2(np.hypot(Xc1[:, 0], Xc1[:, 1]), Xc1[:, 2])
+    th = p1.field_angles(res1.x)
     a_init = step2_polynomial(ideal.f_px, opt.order, float(th.min()), float(th.max()))
 
     # step 3: full model
-    def step3(obs, ex_start, intr_start):
-        p3 = _Problem(obs, K, opt.offset_form, opt.fixed_z1, "poly", opt.order, W, H)
+    def step3(obs, ex_start, intr_start, geometry=None):
+        p3 = _Problem(obs, K, opt.offset_form, opt.fixed_z1, "poly", opt.order, W, H, geometry)
         x3 = p3.pack(ex_start, intr_start)
         return p3, x3
 
     intr0 = ScaramuzzaModel(ideal.u0, ideal.v0, 1.0, 0.0, a_init, W, H)
-    p3, x3 = step3(observations, ex1, intr0)
+    p3, x3 = step3(observations, ex1, intr0, geo)
     res3, hist3 = _solve(p3, x3, opt, loss, opt.robust_scale_px)
     converged = bool(res1.success and res3.success)
     iterations = len(hist1) + len(hist3) - 2
@@ -484,7 +721,7 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
     inliers = np.ones(len(observations), bool)
     outliers = []
     if loss is not None:
-        r_px = p3.fun(res3.x).reshape(-1, 2)
+        r_px = p3.residual_px(res3.x)
         out_mask, _sigma = _robust_outliers(r_px, opt.outlier_sigma)
         norms = np.linalg.norm(r_px, axis=1)
         for i in np.flatnonzero(out_mask):
@@ -504,9 +741,12 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
             message += f" inlier refit: {res3b.message}"
 
     ex3, intr3 = p3.unpack(res3.x)
-    r3, J3 = p3.evaluate(res3.x)[:2]
-    std = _std(p3, res3.x, r3, J3)
-    all_res = predict_uv(intr3, ex3, observations) - observations.uv
+    r3 = p3.residual(res3.x)
+    std = _std(p3, res3.x, r3, p3.jacobian_t(res3.x).T)
+    if p3.n == len(observations) and p3.all_imaged:
+        all_res = p3.residual_px(res3.x)          # = predict_uv(...) - uv, without re-solving
+    else:
+        all_res = predict_uv(intr3, ex3, observations) - observations.uv
     used = all_res[inliers]
     mre = rre_px(np.zeros_like(used), used)
     if not np.isfinite(mre):

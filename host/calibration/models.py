@@ -46,11 +46,26 @@ def _polyval(rho, c):
     return out
 
 
+def branch_end(poly_full, rho_max):
+    """End of the first increasing branch of theta(rho) = atan2(rho, P(rho)): the smallest
+    positive root of d theta / d rho ~ P(rho) - rho P'(rho) = sum (1 - i) c_i rho^i (exact, from
+    the polynomial's roots, so that no narrow dip is missed), at most ``rho_max``."""
+    c = np.asarray(poly_full, float)
+    q = c * (1.0 - np.arange(len(c)))
+    nz = np.flatnonzero(q)
+    if len(nz) == 0 or nz[-1] == 0:
+        return float(rho_max)
+    roots = np.polynomial.polynomial.polyroots(q[: nz[-1] + 1])
+    real = roots.real[(np.abs(roots.imag) <= 1e-9 * np.abs(roots)) & (roots.real > 0)]
+    return float(min(real.min(), rho_max)) if real.size else float(rho_max)
+
+
 def _theta_lut(poly_full, rho_max):
-    """(rho, theta) samples of theta(rho) = atan2(rho, P(rho)) on its first increasing branch."""
-    rho = np.linspace(0.0, rho_max, _LUT_SIZE)
+    """(rho, theta) samples of theta(rho) = atan2(rho, P(rho)) on its first increasing branch
+    (0 .. :func:`branch_end`)."""
+    rho = np.linspace(0.0, branch_end(poly_full, rho_max), _LUT_SIZE)
     th = np.arctan2(rho, _polyval(rho, poly_full))
-    inc = np.diff(th) > 0
+    inc = np.diff(th) > 0                       # round-off at the very end of the branch
     stop = int(np.argmin(inc)) if not inc.all() else len(inc)
     return rho[: stop + 1], th[: stop + 1]
 
