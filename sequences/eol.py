@@ -36,8 +36,15 @@ def steps() -> list[Step]:
 
 
 def step_read_block(ctx):
+    from drivers.interfaces import StoreStatus
     from host import paramblock
 
+    state = ctx.hw.sensor.parameter_state()
+    ctx.measure("unit_calibrated", 1.0 if state.status is StoreStatus.VALID else 0.0, units="bool",
+                low=1.0, description=f"store: {state.status.value}")
+    if state.status is not StoreStatus.VALID:
+        ctx.fail("the unit has no valid parameter block (uncalibrated): run calibrate first",
+                 "unit_calibrated")
     data = bytes(ctx.hw.sensor.read_active_block())
     blk = paramblock.decode(data)
     paramblock.check(blk, ctx.record.dut_id, blk.model.width, blk.model.height)

@@ -36,6 +36,9 @@ def small_config_data(tmp_path, **updates) -> dict:
                  "truth_path": str(truth / "IRHS-T-0001.json")},
                 {"kind": "sensor_slcan", "name": "unit2", "serial": "IRHS-T-0002", "seed": 2,
                  "truth_path": str(truth / "IRHS-T-0002.json")},
+                # never calibrated by any test: the uncalibrated-unit cases
+                {"kind": "sensor_slcan", "name": "unit3", "serial": "IRHS-T-0003", "seed": 3,
+                 "truth_path": str(truth / "IRHS-T-0003.json")},
             ],
         },
         "pose_plan": {"omega_x": {"start_deg": 20, "stop_deg": 80, "step_deg": 10},

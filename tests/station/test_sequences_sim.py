@@ -133,6 +133,13 @@ def test_batch_of_two_units_passes_and_stores_everything(station, sims, tmp_path
     assert_sim_safe(sims.control)
 
 
+def test_eol_refuses_an_uncalibrated_unit(station, sims):
+    rec = _run(station(), "IRHS-T-0003", "eol")      # no test ever calibrates unit 3
+    assert rec.outcome is Outcome.FAIL and rec.failure.measurement == "unit_calibrated"
+    assert rec.step("heaters_on").outcome is Outcome.SKIPPED
+    assert_sim_safe(sims.control)
+
+
 def test_wrong_serial_fails_before_any_heat(station, sims):
     rec = _run(station(), serial="IRHS-T-0099")     # the unit on the bench is IRHS-T-0001
     assert rec.outcome is Outcome.FAIL
