@@ -182,3 +182,81 @@ def test_geometry_warnings_flag_collapsed_or_far_geometry():
     assert any("camera offset" in x for x in w) and any("alpha_deg" in x for x in w)
     _, clean = simulate(0.0, 0)
     assert calibrate(clean).warnings == []
+
+
+@pytest.mark.parametrize("seed", [1000, 1004])
+def test_dense_lm_gives_scipy_minpacks_solution_on_noisy_data(seed):
+    """Our default solver and scipy's least_squares('lm') (the reference) reach the same least-
+    squares solution of noisy Table 2 data when both are run to tight tolerances: the same cost,
+    image-space fit, parameters (to the flatness of the valleys) and covariance std."""
+    noisy, _ = simulate(1.0, seed)
+    tight = dict(ftol=1e-15, xtol=1e-15, gtol=1e-12)
+    ours = calibrate(noisy, options=CalibrationOptions(**tight))
+    ref = calibrate(noisy, options=CalibrationOptions(method="lm", **tight))
+    assert ours.converged and ref.converged
+    assert ours.mre_px == pytest.approx(ref.mre_px, rel=1e-12)
+    assert np.max(np.abs(ours.predict(noisy) - ref.predict(noisy))) < 1e-5
+    assert np.allclose(ours.intrinsics.params, ref.intrinsics.params, rtol=1e-5, atol=0)
+    assert np.allclose(ours.extrinsics.targets, ref.extrinsics.targets, atol=1e-5)
+    assert np.allclose(ours.extrinsics.camera_xyz, ref.extrinsics.camera_xyz, atol=1e-5)
+    for name in ("u0", "v0", "k", "s", "a0", "a2", "a3", "a4", "alpha_deg", "beta_deg", "phi_deg"):
+        assert ours.std[name] == pytest.approx(ref.std[name], rel=1e-4), name
+    assert np.allclose(ours.std["targets"], ref.std["targets"], rtol=1e-4)
+    # at the default tolerances both stop on gtol near that solution
+    a = calibrate(noisy)
+    b = calibrate(noisy, options=CalibrationOptions(method="lm"))
+    assert a.converged and b.converged and "gtol" in a.message
+    assert a.mre_px == pytest.approx(ours.mre_px, rel=3e-3)
+    assert b.mre_px == pytest.approx(ours.mre_px, rel=3e-3)
+
+
+def test_std_is_the_covariance_of_the_jacobian_at_the_solution():
+    """std = sqrt(diag(s^2 (J^T J)^-1)), J by central differences of the public model API."""
+    noisy, _ = simulate(1.0, 1001)
+    res = calibrate(noisy)
+    prob = _Problem(noisy, 3, "printed", 10.0, "poly", 4, 384, 288)
+    x = prob.pack(res.extrinsics, res.intrinsics)
+    J = np.empty((2 * len(noisy), len(x)))
+    for i in range(len(x)):
+        h = 1e-6 * max(1.0, abs(x[i]))
+        xp, xm = x.copy(), x.copy()
+        xp[i] += h
+        xm[i] -= h
+        J[:, i] = (prob.residual_model_api(xp) - prob.residual_model_api(xm)) / (2 * h)
+    r = prob.residual_model_api(x)
+    sd = np.sqrt(np.diag(float(r @ r) / (len(r) - len(x)) * np.linalg.inv(J.T @ J)))
+    o = 8
+    assert res.std["u0"] == pytest.approx(sd[o + 6], rel=1e-4)
+    assert res.std["k"] == pytest.approx(sd[o + 8], rel=1e-4)
+    assert res.std["phi_deg"] == pytest.approx(np.degrees(sd[o + 2]), rel=1e-4)
+    assert res.std["a2"] == pytest.approx(sd[o + 11] * 100.0 ** -1, rel=1e-4)
+
+
+def test_fused_residual_follows_the_models_first_branch():
+    """A polynomial whose theta(rho) has a narrow dip (a degenerate fit met in a Fig. 8 run):
+    the first branch ends at the dip (found exactly, not by sampling), and the solver's residual
+    and the public model agree on which rays are imaged and where."""
+    from host.calibration.estimator import points_in_camera
+    from host.calibration.models import ScaramuzzaModel, branch_end
+
+    m = ScaramuzzaModel(233.6, 290.4, 0.811, 0.1427, (1.4349, 0.002472, -2.1032e-05, 2.0644e-08))
+    rho = np.arange(0.0, 200.0, 1e-3)
+    th = np.arctan2(rho, m.P(rho))
+    first_dip = rho[np.argmax(np.diff(th) <= 0)]
+    assert branch_end(m.poly_full(), 1920.0) == pytest.approx(first_dip, abs=2e-3)
+    assert 1 < first_dip < 100 and th.max() > np.radians(95)    # the second branch goes on
+    th_end = np.arctan2(first_dip, m.P(first_dip))
+    rays = np.radians([30.0, 60.0])
+    rays = np.concatenate([rays, [th_end - 1e-4, th_end + 1e-4, np.radians(100.0)]])
+    _, valid = m.project(np.stack([np.sin(rays), 0 * rays, np.cos(rays)], -1))
+    assert valid.tolist() == [True, True, True, False, False]
+    noisy, _ = simulate(0.5, 1)
+    prob = _Problem(noisy, 3, "printed", 10.0, "poly", 4, 384, 288)
+    tilted = replace(TABLE2_TRUE_EXTRINSICS, alpha_deg=-30.0)     # field angles 61..94 deg
+    x = prob.pack(tilted, m)
+    fused, api = prob.residual(x).copy(), prob.residual_model_api(x)
+    imaged = m.project(points_in_camera(tilted, noisy))[1][prob.geo.order]
+    assert 0 < imaged.sum() < len(imaged)            # some rays fall past the first branch
+    assert not prob.all_imaged
+    both = np.concatenate([imaged, imaged])
+    assert np.allclose(fused[both], api[both], atol=1e-9)
