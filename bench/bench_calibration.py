@@ -7,8 +7,10 @@
 2. speed: median time of one full three-step calibration of the Table 2 set (665 points) with
    our solver (dense LM on the normal equations, fused analytic residual + Jacobian) and, in the
    same run, the same three steps with scipy.optimize.least_squares: 'lm' (MINPACK) with our
-   analytic Jacobian, and '2-point' finite differences of the same residual with 'lm' and with
-   scipy's default 'trf'; the ratios;
+   analytic Jacobian, and '2-point' finite differences of the same (fused) residual with 'lm' and
+   with scipy's default 'trf', and with 'lm' of the residual computed through the public model
+   API (Extrinsics -> Eq. 3 -> model.project, as a numerical-Jacobian user would write it); the
+   ratios;
 3. Fig. 8: mean optimal RRE vs the limit sigma sqrt(p/(2n)) at every sigma, converged runs, time
    (process pool of --workers, default 2);
 4. OCamCalib files: project vs exact world2cam (px) and unproject vs cam2world over the image.
@@ -61,6 +63,7 @@ SOLVERS = (   # label, options; the first is ours (the default), the others run 
     ("scipy lm analytic", CalibrationOptions(method="lm")),
     ("scipy lm 2-point", CalibrationOptions(method="lm", jacobian="2-point")),
     ("scipy trf 2-point", CalibrationOptions(method="trf", jacobian="2-point")),
+    ("scipy lm 2-point model-API", CalibrationOptions(method="lm", jacobian="2-point-model")),
 )
 
 
@@ -87,7 +90,9 @@ def bench_speed(repeats: int, seeds: int):
     med = {lab: {c: statistics.median(v) for c, v in d.items()} for lab, d in times.items()}
     labels = [lab for lab, _ in SOLVERS]
     print("   median ms per data set (ratio = solver / ours):")
-    print(f"   {'data':<20} {'n':>4} " + " ".join(f"{lab:>18}" for lab in labels) + "  same MRE")
+    print("   columns: " + ", ".join(f"[{i}] {lab}" for i, lab in enumerate(labels)))
+    print(f"   {'data':<20} {'n':>4} " + " ".join(f"{'[' + str(i) + ']':>18}" for i in range(len(labels)))
+          + "  same MRE")
     for cname, obs in cases:
         cells = [f"{1e3 * med[lab][cname]:>9.1f}" + (
             f" ({med[lab][cname] / med['ours'][cname]:>5.1f}x)" if lab != "ours" else " " * 9)
@@ -98,11 +103,12 @@ def bench_speed(repeats: int, seeds: int):
     overall = {lab: statistics.median(med[lab].values()) for lab in labels}
     print("   median over the data sets: " + ", ".join(
         f"{lab} {1e3 * overall[lab]:.1f} ms" for lab in labels))
-    r_lm = overall["scipy lm 2-point"] / overall["ours"]
-    r_trf = overall["scipy trf 2-point"] / overall["ours"]
-    print(f"   ours {1e3 * overall['ours']:.1f} ms (goal <= 30 ms); finite-difference solves / ours: "
-          f"'lm' + '2-point' {r_lm:.1f}x, 'trf' + '2-point' {r_trf:.1f}x (goal >= 20x); "
-          f"scipy 'lm' analytic / ours {overall['scipy lm analytic'] / overall['ours']:.1f}x")
+    ratio = {lab: overall[lab] / overall["ours"] for lab in labels}
+    print(f"   ours {1e3 * overall['ours']:.1f} ms (goal <= 30 ms); finite-difference solves / ours "
+          f"(goal >= 20x): 'lm' + '2-point' {ratio['scipy lm 2-point']:.1f}x, 'trf' + '2-point' "
+          f"{ratio['scipy trf 2-point']:.1f}x (same fused residual), 'lm' + '2-point' of the "
+          f"residual through the public model API {ratio['scipy lm 2-point model-API']:.1f}x; "
+          f"scipy 'lm' with our analytic Jacobian / ours {ratio['scipy lm analytic']:.1f}x")
     print(f"   load average after: {os.getloadavg()[0]:.2f}")
     return overall["ours"] <= 0.030, overall
 

@@ -18,6 +18,7 @@ inliers re-solved by plain least squares), and model-order selection of N by hel
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -233,6 +234,7 @@ class _Problem:
         self._JT[self.n_ext, 0] = 1.0
         self._JT[self.n_ext + 1, 1] = 1.0
         self._JX = np.empty((2, 3, n))
+        self._W = np.empty((order, n))
         self._res = np.empty((2, n))
         self._state = None
         self._rho_prev = None
@@ -269,26 +271,35 @@ class _Problem:
 
     # -- the polynomial root
     def _rho(self, c_full, theta, cot):
-        """Smallest positive root rho of rho cot(theta) - P(rho) = 0 for every ray
-        (the end of the first increasing branch of theta(rho) for rays past the model's field)
-        and the mask of rays inside the field."""
-        g = self._lut_unit * branch_end(c_full, self._rho_max)            # the models' branch
-        th_g = np.arctan2(g, _horner(g, c_full.tolist()))
-        inc = th_g[1:] > th_g[:-1]                   # round-off at the very end of the branch
-        stop = self._LUT_N - 1 if inc.all() else int(np.argmin(inc))
-        th_end, rho_end = th_g[stop], g[stop]
-        ok = theta <= th_end
-        all_ok = bool(ok.all())
-        c_full = c_full.tolist()
-        dc = [i * ci for i, ci in enumerate(c_full)][1:]
-        tol = 1e-13 * (1.0 + rho_end)
+        """Smallest positive root rho of rho cot(theta) - P(rho) = 0 for every ray (the end of
+        the first increasing branch of theta(rho) for rays past it, as the models' ``clamp``) and
+        the mask of rays inside the branch."""
+        cl = c_full.tolist()
         rho = self._rho_prev
         fresh = rho is None or len(rho) != len(theta)
-        rho = np.interp(theta, th_g[:stop + 1], g[:stop + 1]) if fresh else rho.copy()
+        rho_end = None
+        if not fresh:
+            # warm: theta(rho) is certified increasing on [0, rho_hi] (so every ray with
+            # theta <= theta(rho_hi) has its unique first-branch root there) without the roots
+            rho_hi = 1.25 * float(rho.max()) + 1.0
+            if rho_hi < self._rho_max and _increasing_up_to(cl, rho_hi):
+                th_hi = math.atan2(rho_hi, _poly_scalar(cl, rho_hi))
+                if float(theta.max()) <= th_hi:
+                    rho_end, th_end = rho_hi, th_hi
+            rho = rho.copy()
+        if rho_end is None:
+            rho_end = branch_end(c_full, self._rho_max)                    # as the models
+            th_end = math.atan2(rho_end, _poly_scalar(cl, rho_end))
+        ok = theta <= th_end
+        all_ok = bool(ok.all())
+        dc = [i * ci for i, ci in enumerate(cl)][1:]
+        tol = 1e-13 * (1.0 + self._rho_max)
+        if fresh:
+            rho = self._rho_start(cl, rho_end, theta)
         for _attempt in range(2):
             converged = False
-            for it in range(_NEWTON_MAX_STEPS):
-                P, dP = _horner2(rho, c_full, dc)
+            for _ in range(_NEWTON_MAX_STEPS):
+                P, dP = _horner2(rho, cl, dc)
                 step = rho * cot
                 step -= P
                 dP -= cot
@@ -296,21 +307,34 @@ class _Problem:
                 if not all_ok:
                     step[~ok] = 0.0
                 rho += step
-                if it >= 1 and not np.max(np.abs(step)) > tol:      # NaN: not converged
+                if not np.max(np.abs(step)) > tol:      # NaN: not converged
                     converged = True
                     break
-            # the right root: on the first increasing branch [0, rho_end], converged
-            good = ok & (rho >= 0.0) & (rho <= rho_end)
-            if converged and bool((good | ~ok).all()):
-                break
+            # the right root: on the first increasing branch [0, rho_end] (unique there)
+            if converged:
+                r_in = rho if all_ok else rho[ok]
+                if r_in.size == 0 or (r_in.min() >= 0.0 and r_in.max() <= rho_end):
+                    break
             if fresh:
                 break
-            rho = np.interp(theta, th_g[:stop + 1], g[:stop + 1])
+            rho_end = branch_end(c_full, self._rho_max)
+            th_end = math.atan2(rho_end, _poly_scalar(cl, rho_end))
+            ok = theta <= th_end
+            all_ok = bool(ok.all())
+            rho = self._rho_start(cl, rho_end, theta)
             fresh = True
         if not all_ok:
             rho[~ok] = rho_end
         self._rho_prev = rho
         return rho, ok
+
+    def _rho_start(self, cl, rho_end, theta):
+        """Cold start: rho from a theta(rho) table on the first branch."""
+        g = self._lut_unit * rho_end
+        th_g = np.arctan2(g, _horner(g, cl))
+        inc = th_g[1:] > th_g[:-1]                   # round-off at the very end of the branch
+        stop = self._LUT_N - 1 if inc.all() else int(np.argmin(inc))
+        return np.interp(theta, th_g[:stop + 1], g[:stop + 1])
 
     # -- evaluation
     def residual(self, x):
@@ -389,21 +413,16 @@ class _Problem:
             drho_dr, drho_dz = P * iD, -rho * iD
             JT[ni + 2, 0] = up
             JT[ni + 3, 0] = vp
-            wi = r * iD * RHO_SCALE_PX                     # d rho / d b_i = r rho^i R^(1-i) / D
+            # d rho / d b_i = r rho^i R^(1-i) / D for the powers 0, 2, 3, .., N
+            W = self._W
+            np.multiply(r, iD * RHO_SCALE_PX, out=W[0])
             rho_s = rho * (1.0 / RHO_SCALE_PX)
-            prev = 0
-            for j, pw in enumerate(self._powers):
-                for _ in range(pw - prev):
-                    wi = wi * rho_s
-                prev = pw
-                wy = wi * sy
-                col = JT[ni + 4 + j]
-                np.multiply(wi, cx, out=col[0])
-                if k != 1.0:
-                    col[0] *= k
-                if s != 0.0:
-                    col[0] += s * wy
-                col[1] = wy
+            np.multiply(W[0], rho_s * rho_s, out=W[1])
+            for j in range(2, len(W)):
+                np.multiply(W[j - 1], rho_s, out=W[j])
+            blk = JT[ni + 4:]
+            np.multiply(W, sy, out=blk[:, 1])
+            np.multiply(W, k * cx + s * sy if (k != 1.0 or s != 0.0) else cx, out=blk[:, 0])
         q = rho * inv_r
         a = drho_dr - q
         acx, asy = a * cx, a * sy
@@ -494,6 +513,27 @@ _I3 = np.eye(3)
 _K_XYZ = np.array([[[0, 0, 0], [0, 0, 1], [0, -1, 0]],
                    [[0, 0, -1], [0, 0, 0], [1, 0, 0]],
                    [[0, 1, 0], [-1, 0, 0], [0, 0, 0]]], float)
+
+
+def _poly_scalar(c, x: float) -> float:
+    """P(x) for a float x and ascending coefficients c."""
+    p = 0.0
+    for ci in reversed(c):
+        p = p * x + ci
+    return p
+
+
+def _increasing_up_to(c, rho_hi: float) -> bool:
+    """True when theta(rho) = atan2(rho, P(rho)) is certainly increasing on [0, rho_hi]:
+    d theta/d rho has the sign of Q(rho) = sum (1 - i) c_i rho^i, and Q >= q_0 + (its negative
+    terms at rho_hi) > 0 there (a cheap sufficient test; the exact branch end otherwise)."""
+    q0 = c[0]
+    low = q0
+    for i in range(2, len(c)):
+        qi = (1 - i) * c[i]
+        if qi < 0.0:
+            low += qi * rho_hi ** i
+    return q0 > 0.0 and low > 0.0
 
 
 def _horner(x, c):

@@ -82,14 +82,13 @@ def levenberg_marquardt(residual, jacobian_t, x0, ftol=1e-12, xtol=1e-12, gtol=1
         njev += 1
         A = JT @ JT.T
         g = JT @ r
-        col2 = np.diag(A).copy()
-        if not (np.isfinite(col2).all() and np.isfinite(g).all()):
+        col = np.sqrt(np.diag(A))
+        if not np.isfinite(col.sum() + g.sum()):
             return LMResult(x, 0.5 * cost, "nonfinite", False, nfev, njev, history)
-        col = np.sqrt(col2)
-        # gtol: cosine between the residual vector and every Jacobian column (MINPACK)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            cosines = np.abs(g) / (col * np.sqrt(cost))
-        if np.max(np.where(col > 0, cosines, 0.0)) <= gtol:
+        # gtol: cosine between the residual vector and every Jacobian column (MINPACK; columns
+        # that are zero do not count)
+        safe = np.where(col > 0, col, np.inf)
+        if float(np.max(np.abs(g) / safe)) <= gtol * np.sqrt(cost):
             return LMResult(x, 0.5 * cost, "gtol", True, nfev, njev, history)
         diag = np.where(col > 0, col, 1.0) if diag is None else np.maximum(diag, col)
         d2 = diag * diag
@@ -99,7 +98,7 @@ def levenberg_marquardt(residual, jacobian_t, x0, ftol=1e-12, xtol=1e-12, gtol=1
             M = A.copy()
             M.flat[:: len(M) + 1] += lam * d2
             _chol, h, info = dposv(M, mg, lower=1)        # Cholesky solve (LAPACK)
-            if info != 0 or not np.isfinite(h).all():
+            if info != 0 or not np.isfinite(h.sum()):
                 lam, nu = lam * nu, nu * 2.0
                 if lam > LAMBDA_MAX:
                     return LMResult(x, 0.5 * cost, "stalled", True, nfev, njev, history)

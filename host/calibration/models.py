@@ -55,7 +55,12 @@ def branch_end(poly_full, rho_max):
     nz = np.flatnonzero(q)
     if len(nz) == 0 or nz[-1] == 0:
         return float(rho_max)
-    roots = np.polynomial.polynomial.polyroots(q[: nz[-1] + 1])
+    q = q[: nz[-1] + 1]
+    d = len(q) - 1
+    companion = np.zeros((d, d))                # eigenvalues = roots (LAPACK balances it)
+    companion[1:, :-1] = np.eye(d - 1)
+    companion[:, -1] = -q[:-1] / q[-1]
+    roots = np.linalg.eigvals(companion)
     real = roots.real[(np.abs(roots.imag) <= 1e-9 * np.abs(roots)) & (roots.real > 0)]
     return float(min(real.min(), rho_max)) if real.size else float(rho_max)
 
