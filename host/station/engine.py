@@ -142,6 +142,7 @@ class Engine:
         self.state = state if state is not None else {}
         self._ended = False
         self._aborted = False
+        self._errored = False
         self.teardown_timeout_s = cfg.safety.teardown_timeout_s
 
     def emit(self, kind: str, message: str = "", **data):
@@ -174,6 +175,13 @@ class Engine:
                     self.emit("info", f"{what} at step {step.name}")
                     if self.record.failure is None:
                         self.record.failure = FailureReason(step=step.name, message=what)
+                except WatchdogTrip as exc:
+                    # the watchdog interrupted the engine between two steps
+                    self._ended = self._errored = True
+                    self.emit("info", f"watchdog at step {step.name}: {exc}")
+                    if self.record.failure is None:
+                        self.record.failure = FailureReason(step=step.name,
+                                                            message=f"watchdog: {exc}")
         finally:
             with deferred_interrupts(self.emit) as d:
                 self._final_safe_state()
@@ -344,6 +352,8 @@ class Engine:
         outs = [s.outcome for s in self.record.steps]
         if self._aborted:
             outs.append(Outcome.ABORTED)
+        if self._errored:
+            outs.append(Outcome.ERROR)
         if self.record.summary.get("safe_state_confirmed") is False:
             outs.append(Outcome.ERROR)
         self.record.outcome = Outcome.combine(outs)

@@ -92,7 +92,9 @@ class SafetyController:
         self.trip_exc: type[WatchdogTrip] = WatchdogTrip
         self.trips: list[str] = []     # every watchdog trip's reason, in order
         self._main_ident = threading.main_thread().ident
-        self.interrupt_main = True
+        #: send SIGUSR1 to the main thread on a trip: only while a run has its handler installed
+        #: (install_signal_handlers), never into a process whose default action is to die
+        self.interrupt_main = False
         self.history: list[dict] = []   # every safe-state action: reason, problems, time
 
     # ----------------------------------------------------------------------------- sequence API
@@ -275,8 +277,12 @@ def install_signal_handlers(safety: SafetyController | None, emit: Callable):
 
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGUSR1, on_usr1)
+    if safety is not None:
+        safety.interrupt_main = True
 
     def restore():
+        if safety is not None:
+            safety.interrupt_main = False
         for s, h in prev.items():
             signal.signal(s, h)
     return restore
@@ -297,13 +303,15 @@ class deferred_interrupts:
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
-            for s in (signal.SIGINT, signal.SIGTERM):
+            for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1):
                 self._prev[s] = signal.getsignal(s)
                 signal.signal(s, self._handler)
         return self
 
     def _handler(self, signum, frame):
         name = signal.Signals(signum).name
+        if signum == signal.SIGUSR1:
+            return  # the watchdog's interrupt: the safe state is being driven here anyway
         self.received.append(name)
         self.emit("warning", f"{name} received while driving the safe state: finishing it first")
 
