@@ -340,6 +340,8 @@ class _Problem:
     def residual(self, x):
         """Residuals (2n,) (model - measured: all u, then all v; rows sorted by target) at
         ``x``; keeps the state for :meth:`jacobian_t`. Returns an internal buffer."""
+        if self._state is not None and np.array_equal(self._state[0], x):
+            return self._res.reshape(-1)
         o = self._o
         al, be, ph = x[o:o + 3]
         t = x[o + 3:o + 6]

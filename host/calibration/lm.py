@@ -3,19 +3,22 @@
 Why not scipy.optimize.least_squares: with ~20 parameters and ~1300 residuals, MINPACK's QR of
 the full Jacobian at every iteration (and its per-iteration Python/Fortran overhead) costs more
 than our whole analytic residual + Jacobian evaluation. The normal matrix J^T J is only P x P:
-one BLAS product per accepted iterate, then a Cholesky factorisation per trial step.
+one BLAS product per Jacobian, then Cholesky factorisations of P x P matrices (microseconds).
 
-The method (Marquardt 1963; Nielsen's damping update, Madsen, Nielsen & Tingleff, "Methods for
-non-linear least squares problems", 2004, Sec. 3.2):
-    solve (J^T J + lam D^2) h = -J^T r, D = Marquardt's diagonal scaling (running maximum of the
-    Jacobian column norms, as MINPACK's mode 1 / scipy's x_scale='jac');
-    gain ratio q = (actual reduction) / (reduction predicted by the linear model);
-    q > 1e-4: accept, lam *= max(1/3, 1 - (2q - 1)^3), nu = 2;  else: lam *= nu, nu *= 2.
+The method is MINPACK's (Moré 1978, "The Levenberg-Marquardt algorithm: implementation and
+theory"), on the normal equations instead of a QR of J:
+    variables scaled by D = Marquardt's diagonal (running maximum of the Jacobian column norms,
+    MINPACK's mode 1 / scipy's x_scale='jac');
+    trust region |D h| <= delta; the step h(lam) = -(J^T J + lam D^2)^-1 J^T r with lam found by
+    Moré's safeguarded Newton iteration on |D h(lam)| = delta (within 10%; lam = 0, the
+    Gauss-Newton step, when that lies inside);
+    gain ratio q = actual / predicted reduction; q <= 1/4: shrink delta, q >= 3/4 (or a
+    Gauss-Newton step): delta = 2 |D h| (MINPACK's update); accept when q >= 1e-4.
 Stopping criteria with MINPACK's semantics (so the estimator's tolerances mean the same thing
 with either solver; cost = sum of squared residuals):
     gtol: max_j |J_j . r| / (|J_j| |r|) <= gtol at an iterate (cosine of residual and columns);
     ftol: relative actual and predicted reductions both <= ftol (and q <= 2) for a trial step;
-    xtol: |D h| <= xtol (|D x| + xtol) for a trial step;
+    xtol: delta <= xtol |D x|;
     max_nfev residual evaluations (Jacobian evaluations not counted, as MINPACK's lmder).
 """
 from __future__ import annotations
@@ -23,12 +26,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg.lapack import dposv
+from scipy.linalg.lapack import dposv, dtrtrs
 
 ACCEPT_RATIO = 1e-4
-LAMBDA0 = 1e-3
-LAMBDA_MAX = 1e16
-DECREASE_MIN = 1.0 / 3.0
+STEP_BOUND_FACTOR = 100.0      # MINPACK's ``factor``: initial delta = factor |D x0|
+LAMBDA_SEARCH_STEPS = 10
 
 MESSAGES = {
     "gtol": "`gtol` termination condition is satisfied.",
@@ -37,7 +39,7 @@ MESSAGES = {
     "ftol+xtol": "Both `ftol` and `xtol` termination conditions are satisfied.",
     "zero": "The residuals are zero.",
     "max_nfev": "The maximum number of function evaluations is exceeded.",
-    "stalled": "No further reduction is possible (damping at its limit).",
+    "stalled": "No further reduction is possible (the trust region vanished).",
     "nonfinite": "The residuals or the Jacobian are not finite at the starting point.",
 }
 
@@ -59,6 +61,54 @@ class LMResult:
         return MESSAGES[self.status]
 
 
+def _solve_damped(As, gs, lam):
+    """p = -(As + lam I)^-1 gs by Cholesky; returns (p, lower factor) or (None, None)."""
+    M = As.copy()
+    M.flat[:: len(M) + 1] += lam
+    c, p, info = dposv(M, -gs, lower=1)
+    if info != 0 or not np.isfinite(p.sum()):
+        return None, None
+    return p, c
+
+
+def _lm_step(As, gs, delta, lam):
+    """Moré's search for lam >= 0 with |p(lam)| ~ delta (scaled variables). Returns (lam, p)."""
+    gnorm = float(np.linalg.norm(gs))
+    p, _ = _solve_damped(As, gs, 0.0)
+    if p is not None and np.linalg.norm(p) <= 1.1 * delta:
+        return 0.0, p                                    # Gauss-Newton step inside the region
+    lo, hi = 0.0, gnorm / delta
+    if lam <= 0.0:
+        lam = 1e-3 * hi
+    best = None
+    for _ in range(LAMBDA_SEARCH_STEPS):
+        if not lo < lam < hi:
+            lam = max(1e-3 * hi, np.sqrt(lo * hi))
+        p, c = _solve_damped(As, gs, lam)
+        if p is None:                                   # not positive definite: more damping
+            lo = lam
+            continue
+        pn = float(np.linalg.norm(p))
+        best = (lam, p)
+        if abs(pn - delta) <= 0.1 * delta:
+            break
+        if pn > delta:
+            lo = max(lo, lam)
+        else:
+            hi = min(hi, lam)
+        q, _info = dtrtrs(c, p, lower=1)
+        qn2 = float(q @ q)
+        lam = lam + (pn * pn / qn2) * (pn - delta) / delta
+    if best is None:
+        lam = hi if hi > 0 else 1.0
+        while True:
+            p, _ = _solve_damped(As, gs, lam)
+            if p is not None:
+                return lam, p
+            lam *= 10.0
+    return best
+
+
 def levenberg_marquardt(residual, jacobian_t, x0, ftol=1e-12, xtol=1e-12, gtol=1e-8,
                         max_nfev=1000) -> LMResult:
     """Minimise |residual(x)|^2.
@@ -73,8 +123,10 @@ def levenberg_marquardt(residual, jacobian_t, x0, ftol=1e-12, xtol=1e-12, gtol=1
     if not np.isfinite(cost):
         return LMResult(x, 0.5 * cost, "nonfinite", False, nfev, njev, [cost])
     history = [cost]
-    lam, nu = LAMBDA0, 2.0
     diag = None
+    delta = None
+    lam = 0.0
+    first = True
     while True:
         if cost == 0.0:
             return LMResult(x, 0.0, "zero", True, nfev, njev, history)
@@ -91,49 +143,55 @@ def levenberg_marquardt(residual, jacobian_t, x0, ftol=1e-12, xtol=1e-12, gtol=1
         if float(np.max(np.abs(g) / safe)) <= gtol * np.sqrt(cost):
             return LMResult(x, 0.5 * cost, "gtol", True, nfev, njev, history)
         diag = np.where(col > 0, col, 1.0) if diag is None else np.maximum(diag, col)
-        d2 = diag * diag
-        mg = -g
+        As = A / np.outer(diag, diag)
+        gs = g / diag
         xnorm = float(np.linalg.norm(diag * x))
+        if delta is None:
+            delta = STEP_BOUND_FACTOR * xnorm if xnorm > 0 else STEP_BOUND_FACTOR
         while True:   # trial steps at this iterate until one is accepted or a test is met
-            M = A.copy()
-            M.flat[:: len(M) + 1] += lam * d2
-            _chol, h, info = dposv(M, mg, lower=1)        # Cholesky solve (LAPACK)
-            if info != 0 or not np.isfinite(h.sum()):
-                lam, nu = lam * nu, nu * 2.0
-                if lam > LAMBDA_MAX:
-                    return LMResult(x, 0.5 * cost, "stalled", True, nfev, njev, history)
-                continue
+            lam, p = _lm_step(As, gs, delta, lam)
+            pnorm = float(np.linalg.norm(p))
+            if first:
+                delta = min(delta, pnorm)
+                first = False
+            h = p / diag
             x_new = x + h
             r_new = residual(x_new)
             nfev += 1
             cost_new = float(r_new @ r_new)
-            Dh2 = float(h @ (d2 * h))
-            predicted = float(h @ (A @ h)) + 2.0 * lam * Dh2      # = -2 g.h - h.A.h >= 0
-            actual = cost - cost_new if np.isfinite(cost_new) else -np.inf
-            q = actual / predicted if predicted > 0 else -np.inf
-            f_conv = (abs(actual) <= ftol * cost and predicted <= ftol * cost and q <= 2.0)
-            x_conv = np.sqrt(Dh2) <= xtol * (xnorm + xtol)
-            accepted = q > ACCEPT_RATIO
+            # relative reductions as MINPACK (fnorm^2 = cost)
+            Ap = As @ p
+            jh2 = float(p @ Ap)                                 # |J h|^2
+            lp2 = lam * pnorm * pnorm
+            prered = (jh2 + 2.0 * lp2) / cost
+            dirder = -(jh2 + lp2) / cost
+            actred = 1.0 - cost_new / cost if np.isfinite(cost_new) and \
+                cost_new < 100.0 * cost else -1.0
+            ratio = actred / prered if prered != 0 else 0.0
+            if ratio <= 0.25:                                   # MINPACK's radius update
+                temp = 0.5 if actred >= 0 else 0.5 * dirder / (dirder + 0.5 * actred)
+                if cost_new >= 100.0 * cost or not np.isfinite(cost_new) or temp < 0.1:
+                    temp = 0.1
+                delta = temp * min(delta, pnorm / 0.1)
+                lam = lam / temp
+            elif lam == 0.0 or ratio >= 0.75:
+                delta = pnorm / 0.5
+                lam = 0.5 * lam
+            accepted = ratio >= ACCEPT_RATIO
             if accepted:
                 x, r, cost = x_new, r_new, cost_new
                 history.append(cost)
-                lam *= max(DECREASE_MIN, 1.0 - (2.0 * q - 1.0) ** 3)
-                nu = 2.0
-            else:
-                lam, nu = lam * nu, nu * 2.0
-            if f_conv or x_conv:
-                if not accepted:       # leave the residual callback at the returned x
+                xnorm = float(np.linalg.norm(diag * x))
+            f_conv = abs(actred) <= ftol and prered <= ftol and 0.5 * ratio <= 1.0
+            x_conv = delta <= xtol * xnorm
+            if f_conv or x_conv or nfev >= max_nfev or delta <= 1e-300:
+                if not accepted:        # leave the residual callback at the returned x
                     r = residual(x)
-                    nfev += 1
-                status = "ftol+xtol" if f_conv and x_conv else ("ftol" if f_conv else "xtol")
-                return LMResult(x, 0.5 * cost, status, True, nfev, njev, history)
-            if nfev >= max_nfev:
-                if not accepted:
-                    r = residual(x)
-                return LMResult(x, 0.5 * cost, "max_nfev", False, nfev, njev, history)
-            if lam > LAMBDA_MAX:
-                if not accepted:
-                    r = residual(x)
+                if f_conv or x_conv:
+                    status = "ftol+xtol" if f_conv and x_conv else ("ftol" if f_conv else "xtol")
+                    return LMResult(x, 0.5 * cost, status, True, nfev, njev, history)
+                if nfev >= max_nfev:
+                    return LMResult(x, 0.5 * cost, "max_nfev", False, nfev, njev, history)
                 return LMResult(x, 0.5 * cost, "stalled", True, nfev, njev, history)
             if accepted:
                 break
