@@ -60,8 +60,18 @@ def main() -> int:
     loaded = parse_config(text, "station_config/sim.yaml")
     serial = "IRHS-SIM-0001"
     spent: dict = {}
+    in_sweep: dict = {}
+
+    class SweepLog(EventLog):
+        """Snapshots the driver time at the sweep's start and end (driver time of the sweep)."""
+
+        def emit(self, kind, message="", **data):
+            if data.get("step") == "sweep" and kind in ("step_start", "step_end"):
+                in_sweep[kind] = sum(v[0] for v in spent.values())
+            super().emit(kind, message, **data)
+
     with tempfile.TemporaryDirectory() as tmp, \
-            Station(loaded, runs_dir=tmp, events=EventLog(quiet=True)) as st:
+            Station(loaded, runs_dir=tmp, events=SweepLog(quiet=True)) as st:
         hw = st.hw
         hw.table, hw.sensor = Timed(hw.table, spent), Timed(hw.sensor, spent)
         hw.supplies = {k: Timed(v, spent) for k, v in hw.supplies.items()}
@@ -88,10 +98,7 @@ def main() -> int:
     assert rec.outcome.value == "PASS", rec.failure
     d = sweep.data
     n_imaged = d["n_imaged"]
-    # driver time during the sweep only: approximate by all driver time minus the other steps'
-    other = sum(s.duration_s for s in rec.steps if s.name != "sweep")
-    drv = sum(v[0] for v in spent.values())
-    drv_sweep = max(drv - other, 0.0)
+    drv_sweep = in_sweep["step_end"] - in_sweep["step_start"]     # driver time in the sweep
     host_sweep = sweep.duration_s - drv_sweep
     thermal_s = rec.step("thermal_stability").data["stable_after_s"]
     virt = rec.cycle_time["virtual_s"]
