@@ -23,6 +23,7 @@ with either solver; cost = sum of squared residuals):
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -73,9 +74,9 @@ def _solve_damped(As, gs, lam):
 
 def _lm_step(As, gs, delta, lam):
     """Moré's search for lam >= 0 with |p(lam)| ~ delta (scaled variables). Returns (lam, p)."""
-    gnorm = float(np.linalg.norm(gs))
+    gnorm = math.sqrt(float(gs @ gs))
     p, _ = _solve_damped(As, gs, 0.0)
-    if p is not None and np.linalg.norm(p) <= 1.1 * delta:
+    if p is not None and math.sqrt(float(p @ p)) <= 1.1 * delta:
         return 0.0, p                                    # Gauss-Newton step inside the region
     lo, hi = 0.0, gnorm / delta
     if lam <= 0.0:
@@ -88,7 +89,7 @@ def _lm_step(As, gs, delta, lam):
         if p is None:                                   # not positive definite: more damping
             lo = lam
             continue
-        pn = float(np.linalg.norm(p))
+        pn = math.sqrt(float(p @ p))
         best = (lam, p)
         if abs(pn - delta) <= 0.1 * delta:
             break
@@ -145,12 +146,13 @@ def levenberg_marquardt(residual, jacobian_t, x0, ftol=1e-12, xtol=1e-12, gtol=1
         diag = np.where(col > 0, col, 1.0) if diag is None else np.maximum(diag, col)
         As = A / np.outer(diag, diag)
         gs = g / diag
-        xnorm = float(np.linalg.norm(diag * x))
+        dx = diag * x
+        xnorm = math.sqrt(float(dx @ dx))
         if delta is None:
             delta = STEP_BOUND_FACTOR * xnorm if xnorm > 0 else STEP_BOUND_FACTOR
         while True:   # trial steps at this iterate until one is accepted or a test is met
             lam, p = _lm_step(As, gs, delta, lam)
-            pnorm = float(np.linalg.norm(p))
+            pnorm = math.sqrt(float(p @ p))
             if first:
                 delta = min(delta, pnorm)
                 first = False
@@ -181,7 +183,8 @@ def levenberg_marquardt(residual, jacobian_t, x0, ftol=1e-12, xtol=1e-12, gtol=1
             if accepted:
                 x, r, cost = x_new, r_new, cost_new
                 history.append(cost)
-                xnorm = float(np.linalg.norm(diag * x))
+                dx = diag * x
+                xnorm = math.sqrt(float(dx @ dx))
             f_conv = abs(actred) <= ftol and prered <= ftol and 0.5 * ratio <= 1.0
             x_conv = delta <= xtol * xnorm
             if f_conv or x_conv or nfev >= max_nfev or delta <= 1e-300:
