@@ -15,6 +15,7 @@ from udsoncan.client import Client
 from udsoncan.connections import BaseConnection
 from udsoncan.exceptions import TimeoutException
 
+from drivers.sensor_can import RawDidCodec
 from drivers.sim import fwlib
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -98,17 +99,6 @@ class DirectConnection(BaseConnection):
         self.rx.clear()
 
 
-class RawCodec(udsoncan.DidCodec):
-    def encode(self, value):
-        return bytes(value)
-
-    def decode(self, payload):
-        return bytes(payload)
-
-    def __len__(self):
-        raise udsoncan.DidCodec.ReadAllRemainingData
-
-
 def demo_key(level, seed, params=None):
     return hmac.new(fwlib.DEMO_KEY, bytes(seed), hashlib.sha256).digest()
 
@@ -121,8 +111,8 @@ def client_config() -> dict:
     cfg = dict(udsoncan.configs.default_client_config)
     cfg.update({
         "data_identifiers": {0xF18C: udsoncan.AsciiCodec(16), 0xF195: udsoncan.AsciiCodec(16),
-                             0xFD00: RawCodec(), 0xFD01: RawCodec(), 0xFD02: RawCodec(),
-                             0xFD03: RawCodec(), 0xFD04: RawCodec()},
+                             0xFD00: RawDidCodec(), 0xFD01: RawDidCodec(), 0xFD02: RawDidCodec(),
+                             0xFD03: RawDidCodec(), 0xFD04: RawDidCodec()},
         "security_algo": demo_key,
         "exception_on_negative_response": True,
         "use_server_timing": False,
