@@ -26,6 +26,10 @@ def add_arguments(parser):
                         help="limit of residual evaluations per least-squares step (default 5000)")
     parser.add_argument("--outlier-sigma", type=float, default=5.0,
                         help="outlier threshold in robust standard deviations (default 5)")
+    parser.add_argument("--solver", choices=("dense", "lm", "trf"), default="dense",
+                        help="least-squares solver: dense = our Levenberg-Marquardt on the normal "
+                             "equations (default), lm = scipy's MINPACK (reference), trf = scipy's "
+                             "trust-region reflective (a robust loss always uses trf)")
 
 
 def run(args) -> int:
@@ -61,7 +65,7 @@ def run(args) -> int:
     opt = CalibrationOptions(order=order, select_order=select, offset_form=args.offset_form,
                              fixed_z1=args.fixed_z1, robust_loss=args.robust,
                              robust_scale_px=args.robust_scale_px, outlier_sigma=args.outlier_sigma,
-                             max_nfev=args.max_evals)
+                             max_nfev=args.max_evals, method=args.solver)
     try:
         result = calibrate(obs, guess, opt)
     except InputError as exc:

@@ -131,3 +131,16 @@ def test_fig8_small_run_writes_json_and_png(tmp_path):
     assert d["rre_limit"][1] == pytest.approx(2 * np.sqrt(22 / 1330))
     assert 0.7 < d["rre_optimal"][1] / d["rre_limit"][1] < 1.3
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_calibrate_solver_option_gives_the_same_fit(obs_csv, tmp_path):
+    """--solver lm (scipy's MINPACK, the reference) and the default dense solver: same fit."""
+    docs = {}
+    for solver in ("dense", "lm"):
+        out = tmp_path / f"{solver}.json"
+        r = irhs("calibrate", obs_csv, "--out", out, "--solver", solver)
+        assert r.returncode == 0, r.stderr
+        docs[solver] = json.loads(out.read_text())
+    assert docs["dense"]["mre_px"] == pytest.approx(docs["lm"]["mre_px"], rel=3e-3)
+    r = irhs("calibrate", obs_csv, "--out", tmp_path / "x.json", "--solver", "qr")
+    assert r.returncode == 2 and "--solver" in r.stderr and "Traceback" not in r.stderr
