@@ -72,10 +72,11 @@ def _solve_damped(As, gs, lam):
     return p, c
 
 
-def _lm_step(As, gs, delta, lam):
-    """Moré's search for lam >= 0 with |p(lam)| ~ delta (scaled variables). Returns (lam, p)."""
+def _lm_step(As, gs, delta, lam, gauss_newton):
+    """Moré's search for lam >= 0 with |p(lam)| ~ delta (scaled variables), given the
+    Gauss-Newton step (or None when J^T J is singular). Returns (lam, p)."""
     gnorm = math.sqrt(float(gs @ gs))
-    p, _ = _solve_damped(As, gs, 0.0)
+    p = gauss_newton
     if p is not None and math.sqrt(float(p @ p)) <= 1.1 * delta:
         return 0.0, p                                    # Gauss-Newton step inside the region
     lo, hi = 0.0, gnorm / delta
@@ -150,8 +151,9 @@ def levenberg_marquardt(residual, jacobian_t, x0, ftol=1e-12, xtol=1e-12, gtol=1
         xnorm = math.sqrt(float(dx @ dx))
         if delta is None:
             delta = STEP_BOUND_FACTOR * xnorm if xnorm > 0 else STEP_BOUND_FACTOR
+        gauss_newton = _solve_damped(As, gs, 0.0)[0]
         while True:   # trial steps at this iterate until one is accepted or a test is met
-            lam, p = _lm_step(As, gs, delta, lam)
+            lam, p = _lm_step(As, gs, delta, lam, gauss_newton)
             pnorm = math.sqrt(float(p @ p))
             if first:
                 delta = min(delta, pnorm)
