@@ -82,8 +82,17 @@ estimator:
 
 limits:
   fit_mre_px: {units: px, high: 0.30, marginal_high: 0.20}
+  # Verification limits, derived from the paper's real-hardware result (Table 3: MRE 0.148 px,
+  # std 0.0028 px over 10 cameras): the pixel limit allows 2.4x that (0.35 px, marginal 0.25 px).
+  # The angular limit is the SAME error as an angle: MRE (Eq. 21) is the RMS per coordinate, so
+  # the RMS error length is sqrt(2) x MRE; one pixel spans at most 1/f_px rad, f_px =
+  # f_mm / pitch = 2.3 mm / 17 um = 135.3 px/rad -> 1524.6 arcsec/px. Hence
+  #   angular RMS = sqrt(2) x 1524.6 x MRE = 2156 arcsec/px x MRE
+  #   0.148 px (paper) -> 319 arcsec; 0.35 px -> 755 -> high 750; 0.25 px -> 539 -> marginal 540.
+  # (The demo measures 0.96 of that ratio: 8.6 arcsec at MRE 0.0041 px.) Loading refuses limits
+  # where the two disagree by more than a factor 2 (host.station.config.LIMIT_CONSISTENCY_FACTOR).
   verify_mre_px: {units: px, high: 0.35, marginal_high: 0.25}
-  verify_angular_rms_arcsec: {units: arcsec, high: 120, marginal_high: 90}
+  verify_angular_rms_arcsec: {units: arcsec, high: 750, marginal_high: 540}
   target_drift_px: {units: px, high: 0.25, marginal_high: 0.15}
   n_points: {units: count, low: 200}
   verify_n_points: {units: count, low: 20}

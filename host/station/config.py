@@ -25,6 +25,8 @@ import json
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
+
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from host.errors import ConfigError
@@ -223,10 +225,38 @@ def _lim(units, low=None, high=None, ml=None, mh=None) -> Limit:
     return Limit(units=units, low=low, high=high, marginal_low=ml, marginal_high=mh)
 
 
+ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
+#: ``verify_angular_rms_arcsec`` and ``verify_mre_px`` limits may disagree by at most this factor
+#: (see :func:`expected_angular_rms_arcsec`); more is a ConfigError
+LIMIT_CONSISTENCY_FACTOR = 2.0
+
+
+def arcsec_per_px(f_mm: float, pitch_um: float) -> float:
+    """Angle of one pixel at the lens's focal length (equidistant design r = f theta: the radial
+    scale is f px/rad over the whole field, the tangential one r/sin(theta) >= f, so this is the
+    largest angle one pixel spans). 2.3 mm / 17 um: 135.3 px/rad, 1524.6 arcsec/px."""
+    return ARCSEC_PER_RAD / (f_mm * 1000.0 / pitch_um)
+
+
+def expected_angular_rms_arcsec(mre_px: float, f_mm: float, pitch_um: float) -> float:
+    """The angular RMS that goes with a reprojection MRE: MRE (Eq. 21) is the RMS per
+    COORDINATE, the error vector's RMS length is sqrt(2) MRE, each pixel at most
+    :func:`arcsec_per_px`. (The demo measures 0.96 of this: 8.6 arcsec at 0.0041 px.)"""
+    return float(np.sqrt(2.0) * mre_px * arcsec_per_px(f_mm, pitch_um))
+
+
 class LimitsSection(_Model):
+    """Pass/fail limits. The verification limits are derived from the paper's real-hardware
+    result (Table 3: MRE 0.148 px, std 0.0028 px, three targets): ``verify_mre_px`` high 0.35 px
+    (2.4x the paper's), marginal 0.25 px; ``verify_angular_rms_arcsec`` is the same error as an
+    angle, sqrt(2) x MRE x 1524.6 arcsec/px (f = 2.3 mm, 17 um pitch: 135.3 px/rad; see
+    :func:`expected_angular_rms_arcsec`): 0.35 px -> 755 arcsec, 0.25 px -> 539 arcsec (the
+    paper's 0.148 px is 319 arcsec). ``parse_config`` refuses limits where the two disagree by more
+    than LIMIT_CONSISTENCY_FACTOR for the configured ``guess.f_mm`` / ``guess.pitch_um``."""
+
     fit_mre_px: Limit = _lim("px", high=0.30, mh=0.20)
     verify_mre_px: Limit = _lim("px", high=0.35, mh=0.25)
-    verify_angular_rms_arcsec: Limit = _lim("arcsec", high=120.0, mh=90.0)
+    verify_angular_rms_arcsec: Limit = _lim("arcsec", high=750.0, mh=540.0)
     target_drift_px: Limit = _lim("px", high=0.25, mh=0.15)
     n_points: Limit = _lim("count", low=200)
     verify_n_points: Limit = _lim("count", low=20)     # held-out points the unit reprojects
@@ -383,6 +413,36 @@ def _validate_simulator(cfg: StationConfig, path: Path, data) -> StationConfig:
     return cfg.model_copy(update={"simulator": sim})
 
 
+def limit_consistency_problems(cfg: StationConfig) -> list[tuple[str, float, str]]:
+    """``(key path, value, message)`` for each verification angular bound (high, marginal_high)
+    that disagrees with the matching ``verify_mre_px`` bound by more than
+    LIMIT_CONSISTENCY_FACTOR, at the arcsec-per-px of ``guess.f_mm`` / ``guess.pitch_um``."""
+    lim, g = cfg.limits, cfg.guess
+    out = []
+    for key in ("high", "marginal_high"):
+        px, ang = getattr(lim.verify_mre_px, key), getattr(lim.verify_angular_rms_arcsec, key)
+        if px is None or ang is None or px <= 0:
+            continue
+        want = expected_angular_rms_arcsec(px, g.f_mm, g.pitch_um)
+        ratio = ang / want
+        if not (1.0 / LIMIT_CONSISTENCY_FACTOR <= ratio <= LIMIT_CONSISTENCY_FACTOR):
+            tighter = "fails units the pixel limit passes" if ratio < 1 else "passes units the pixel limit fails"
+            out.append((f"limits.verify_angular_rms_arcsec.{key}", ang,
+                        f"inconsistent with limits.verify_mre_px.{key} = {px:g} px, which is "
+                        f"{want:.0f} arcsec (sqrt(2) x MRE x {arcsec_per_px(g.f_mm, g.pitch_um):.1f} "
+                        f"arcsec/px at f {g.f_mm:g} mm, pitch {g.pitch_um:g} um): a factor "
+                        f"{max(ratio, 1 / ratio):.2f} apart (allowed {LIMIT_CONSISTENCY_FACTOR:g}); "
+                        f"the angular limit {tighter}"))
+    return out
+
+
+def _check_limits(cfg: StationConfig, path: Path, data):
+    for field, value, msg in limit_consistency_problems(cfg):
+        loc = tuple(field.split("."))
+        raise ConfigError(msg, path=str(path), field=field, value=value,
+                          line=line_of(data, loc))
+
+
 def parse_config(text: str, path: str | Path = "<config>", *, check_drivers: bool = True) -> LoadedConfig:
     path = Path(path)
     data = load_yaml(text, str(path))
@@ -392,6 +452,7 @@ def parse_config(text: str, path: str | Path = "<config>", *, check_drivers: boo
         cfg = StationConfig.model_validate(data)
     except ValidationError as exc:
         _raise_validation(exc, path, data)
+    _check_limits(cfg, path, data)
     if cfg.simulator is not None:
         cfg = _validate_simulator(cfg, path, data)
     if check_drivers:

@@ -39,6 +39,19 @@ CASES = {
     "limit": (BASE.replace("fit_mre_px: {units: px, high: 0.30, marginal_high: 0.20}",
                            "fit_mre_px: {units: px, high: 0.30, marginal_high: 0.40}"),
               ["limits.fit_mre_px", "marginal_high must be <= high"]),
+    # the angular limit of the previous config (120 arcsec) against 0.35 px = 755 arcsec
+    "limits_angular_too_tight": (
+        BASE.replace("high: 750, marginal_high: 540", "high: 120, marginal_high: 90"),
+        ["x.yaml:", "limits.verify_angular_rms_arcsec.high", "value 120", "755 arcsec",
+         "factor 6.29 apart", "fails units the pixel limit passes"]),
+    # marginal bounds are compared too: 0.25 px = 539 arcsec
+    "limits_marginal_too_loose": (
+        BASE.replace("high: 750, marginal_high: 540", "high: 1500, marginal_high: 1200"),
+        ["limits.verify_angular_rms_arcsec.marginal_high", "539 arcsec", "factor 2.23 apart",
+         "passes units the pixel limit fails"]),
+    # the same limits with a 9.2 mm lens: 381 arcsec/px, 0.35 px = 189 arcsec
+    "limits_focal_length": (BASE.replace("  f_mm: 2.3\n", "  f_mm: 9.2\n"),
+                            ["limits.verify_angular_rms_arcsec.high", "189 arcsec", "f 9.2 mm"]),
     "supply": (BASE.replace("{target: 3, supply: supply1", "{target: 3, supply: supply9"),
                ["supply 'supply9' is not one of"]),
     "enum": (BASE.replace("  method: default\n", "  method: magic\n"),
@@ -92,3 +105,31 @@ def test_missing_config_file_exits_2(tmp_path):
                         str(tmp_path / "nope.yaml"), "--sequence", "calibrate", "--serial", "S",
                         "--operator", "me"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "config file not found" in r.stderr
+
+
+def test_limit_consistency_derivation():
+    """1 px = 1/f_px rad; angular RMS = sqrt(2) x MRE (the RMS per coordinate) x that; the shipped
+    limits agree within the factor, and both directions of disagreement are found."""
+    from host.station.config import (LIMIT_CONSISTENCY_FACTOR, arcsec_per_px,
+                                     expected_angular_rms_arcsec, limit_consistency_problems)
+
+    assert arcsec_per_px(2.3, 17.0) == pytest.approx(206264.806 / (2300 / 17), rel=1e-8)
+    assert expected_angular_rms_arcsec(0.148, 2.3, 17.0) == pytest.approx(319.1, abs=0.1)
+    cfg = load_config("station_config/sim.yaml").config
+    assert limit_consistency_problems(cfg) == []
+    lim = cfg.limits
+    for px, ang in [(lim.verify_mre_px.high, lim.verify_angular_rms_arcsec.high),
+                    (lim.verify_mre_px.marginal_high, lim.verify_angular_rms_arcsec.marginal_high)]:
+        r = ang / expected_angular_rms_arcsec(px, cfg.guess.f_mm, cfg.guess.pitch_um)
+        assert 0.9 < r < 1.1            # derived, not merely within the allowed factor
+    f = LIMIT_CONSISTENCY_FACTOR
+    edge = expected_angular_rms_arcsec(0.35, 2.3, 17.0)
+    for ang, bad in [(edge * f * 0.99, False), (edge * f * 1.01, True), (edge / f * 1.01, False),
+                     (edge / f * 0.99, True)]:
+        text = BASE.replace("high: 750, marginal_high: 540", f"high: {ang:.3f}")
+        if bad:
+            with pytest.raises(ConfigError, match="verify_angular_rms_arcsec.high"):
+                parse_config(text, "x.yaml", check_drivers=False)
+        else:
+            assert limit_consistency_problems(
+                parse_config(text, "x.yaml", check_drivers=False).config) == []
