@@ -307,9 +307,18 @@ class _Problem:
                 if not all_ok:
                     step[~ok] = 0.0
                 rho += step
-                if not np.max(np.abs(step)) > tol:      # NaN: not converged
+                smax = float(np.max(np.abs(step)))
+                if not smax > tol:                      # NaN: not converged
                     converged = True
                     break
+                if smax < 1e-3:
+                    # Newton's error bound |e_next| <= M |F''| / (2 min |F'|) step^2 (x10 margin)
+                    # says whether the iterate is already within tol: one step saved
+                    m = float(np.min(np.abs(dP)))
+                    if m > 0.0 and 10.0 * _second_derivative_bound(cl, rho_end) \
+                            / (2.0 * m) * smax * smax <= tol:
+                        converged = True
+                        break
             # the right root: on the first increasing branch [0, rho_end] (unique there)
             if converged:
                 r_in = rho if all_ok else rho[ok]
@@ -523,6 +532,11 @@ def _poly_scalar(c, x: float) -> float:
     for ci in reversed(c):
         p = p * x + ci
     return p
+
+
+def _second_derivative_bound(c, rho_hi: float) -> float:
+    """max |P''(rho)| over [0, rho_hi] (bound: sum i (i - 1) |c_i| rho_hi^(i - 2))."""
+    return sum(i * (i - 1) * abs(c[i]) * rho_hi ** (i - 2) for i in range(2, len(c)))
 
 
 def _increasing_up_to(c, rho_hi: float) -> bool:
