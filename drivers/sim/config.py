@@ -74,8 +74,17 @@ FaultKind = Literal[
     "ovp_trip", "ocp_trip",
     # heater fault (``target`` 1..3): the plate temperature keeps swinging
     "never_stable",
+    # device faults (``device`` required; handled by that device, e.g. a sensor_slcan unit):
+    # sensor_reset: power cycle at the next request with service id ``sid`` (after ``skip`` such
+    #   requests), ``when`` "before" (request lost) or "after" (reply sent, then the reboot);
+    # power_cut: the flash loses power after ``n_byte_ops`` byte operations during the next
+    #   request with ``sid`` (default 0x31, the commit routine), ``cut_mode`` as fwlib's;
+    # frame_loss / frame_corruption: ``count`` CAN frames from the device lost / corrupted,
+    #   after ``after`` frames let through; adapter_lost: the bus adapter's connection closes
+    "sensor_reset", "power_cut", "frame_loss", "frame_corruption", "adapter_lost",
 ]
 COMM_FAULTS = {"drop", "delay", "exception", "garbage", "short", "lost_comms"}
+DEVICE_FAULTS = {"sensor_reset", "power_cut", "frame_loss", "frame_corruption", "adapter_lost"}
 
 
 class FaultSpec(BaseModel):
@@ -91,11 +100,35 @@ class FaultSpec(BaseModel):
     code: int = Field(4, ge=1, le=255)
     #: reply delay for kind 'delay'
     delay_s: float = Field(1.0, ge=0)
-    #: how many replies the comm fault affects; None = until cleared
+    #: how many replies (device faults: triggers or frames) the fault affects; None = until
+    #: cleared. Default: None for comm faults, 1 for device faults.
     count: int | None = Field(None, ge=1)
+    #: device faults: trigger service id (sensor_reset needs it; power_cut defaults to 0x31)
+    sid: int | None = Field(None, ge=0, le=0xFF)
+    #: sensor_reset / power_cut: matching requests to let through first
+    skip: int = Field(0, ge=0)
+    #: sensor_reset: reboot before the request is handled, or after its reply went out
+    when: Literal["before", "after"] = "before"
+    #: power_cut: byte operations of the flash before the power goes
+    n_byte_ops: int = Field(0, ge=0)
+    #: power_cut: fwlib cut mode (0 cut byte partial, 1 rest of that operation too, 2 random, 3 clean)
+    cut_mode: int = Field(0, ge=0, le=3)
+    #: frame_loss / frame_corruption: frames from the device let through first
+    after: int = Field(0, ge=0)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _device_fault_count(cls, data):
+        if isinstance(data, dict) and data.get("kind") in DEVICE_FAULTS and "count" not in data:
+            data = {**data, "count": 1}
+        return data
 
     @model_validator(mode="after")
     def _needs(self):
+        if self.kind in DEVICE_FAULTS and self.device is None:
+            raise ValueError(f"fault {self.kind!r} needs 'device' (the simulated device's name)")
+        if self.kind == "sensor_reset" and self.sid is None:
+            raise ValueError("fault 'sensor_reset' needs 'sid' (the request service id that triggers it)")
         if self.kind in {"stall", "following_error", "limit_hit"} and self.axis is None:
             raise ValueError(f"fault {self.kind!r} needs 'axis' ('x' or 'z')")
         if self.kind in {"ovp_trip", "ocp_trip"} and self.channel is None:
@@ -154,3 +187,12 @@ class SimConfig(BaseModel):
             names.add(dev.name)
             validate_device(dev, where=f"devices[{i}]")
         return devices
+
+    @model_validator(mode="after")
+    def _fault_devices_known(self):
+        names = {d.name for d in self.devices}
+        for i, f in enumerate(self.faults):
+            if f.device is not None and f.device not in names:
+                raise ValueError(f"faults[{i}] ({f.kind}): no device {f.device!r} "
+                                 f"(devices: {', '.join(sorted(names))})")
+        return self

@@ -12,11 +12,18 @@ Request ``{"op": NAME, ...}`` -> reply ``{"ok": true, "result": ...}`` or ``{"ok
     settle_heaters {"tol_c": c, "max_s": s} -> {"advanced_s", "stable"}
     reset                                  -> null; the world back to power-on (clock 0)
     endpoints                              -> the device endpoints
+    device      {"device": NAME, "request": {"op": ...}} -> that device's own control op
+                (e.g. the sensor's ``truth``, ``power_cycle``; see the device's module)
     shutdown                               -> null, then the host exits
+
+A device takes part by optional methods: ``control(request)`` (its own ops, sync or async),
+``set_fault(FaultSpec)`` / ``clear_faults()`` (the device fault kinds of
+:mod:`drivers.sim.config`, routed by :meth:`drivers.sim.world.World.attach_device`).
 """
 from __future__ import annotations
 
 import asyncio
+import inspect
 import json
 import socket
 
@@ -27,9 +34,7 @@ async def serve_json_lines(reader, writer, dispatch, *, after=None) -> None:
     """Serve one JSON-lines connection: each request line -> ``await dispatch(req)`` (or a plain
     return value) -> ``{"ok": true, "result": ...}``; a ValidationError, ValueError, KeyError or
     TypeError -> ``{"ok": false, "error": ...}``. ``after(req, reply)`` runs once the reply is sent.
-    Any control channel of a simulated device can use it."""
-    import inspect
-
+    Any control channel of a simulated device can use it (:class:`JsonLinesServer`)."""
     try:
         while raw := await reader.readline():
             req = {}
@@ -55,16 +60,17 @@ async def serve_json_lines(reader, writer, dispatch, *, after=None) -> None:
         writer.close()
 
 
-class ControlServer:
-    def __init__(self, world, endpoints: dict, on_shutdown):
-        self.world = world
-        self.endpoints = endpoints
-        self.on_shutdown = on_shutdown
+class JsonLinesServer:
+    """A JSON-lines control port on ``host``, ephemeral port: every connection is served by
+    :func:`serve_json_lines` with ``dispatch`` (and ``after``). ``start() -> {"host", "port"}``."""
+
+    def __init__(self, host: str, dispatch, *, after=None):
+        self.host, self.dispatch, self.after = host, dispatch, after
         self._server = None
 
     async def start(self) -> dict:
-        self._server = await asyncio.start_server(self._serve, self.world.cfg.host, 0)
-        return {"host": self.world.cfg.host, "port": self._server.sockets[0].getsockname()[1]}
+        self._server = await asyncio.start_server(self._serve, self.host, 0)
+        return {"host": self.host, "port": self._server.sockets[0].getsockname()[1]}
 
     async def stop(self) -> None:
         if self._server is not None:
@@ -72,7 +78,19 @@ class ControlServer:
             self._server = None
 
     async def _serve(self, reader, writer):
-        await serve_json_lines(reader, writer, self._dispatch, after=self._after)
+        await serve_json_lines(reader, writer, self.dispatch, after=self.after)
+
+
+class ControlServer(JsonLinesServer):
+    """The simulator host's control channel (ops in the module docstring). ``devices``: name ->
+    device server, for the ``device`` op."""
+
+    def __init__(self, world, endpoints: dict, on_shutdown, devices: dict | None = None):
+        super().__init__(world.cfg.host, self._dispatch, after=self._after)
+        self.world = world
+        self.endpoints = endpoints
+        self.on_shutdown = on_shutdown
+        self.devices = dict(devices or {})
 
     def _after(self, req: dict, reply: dict) -> None:
         if reply.get("ok") and req.get("op") == "shutdown":
@@ -105,9 +123,24 @@ class ControlServer:
             return None
         if op == "endpoints":
             return self.endpoints
+        if op == "device":
+            return await self._device_op(req)
         if op == "shutdown":
             return None
         raise ValueError(f"unknown op {op!r}")
+
+    async def _device_op(self, req: dict):
+        name, request = req.get("device"), req.get("request")
+        dev = self.devices.get(name)
+        if dev is None:
+            raise ValueError(f"no simulated device {name!r} (have: {', '.join(self.devices) or 'none'})")
+        control = getattr(dev, "control", None)
+        if control is None:
+            raise ValueError(f"device {name!r} has no control ops")
+        if not isinstance(request, dict):
+            raise TypeError('op "device" needs "request": {"op": ...}')
+        result = control(request)
+        return await result if inspect.isawaitable(result) else result
 
 
 class ControlError(RuntimeError):
@@ -191,6 +224,11 @@ class ControlClient:
 
     def now_s(self) -> float:
         return self.call("now")
+
+    def device(self, name: str, op: str, **kwargs):
+        """One control op of simulated device ``name`` through the host's channel, e.g.
+        ``device("sensor", "truth")`` or ``device("sensor", "power_cycle")``."""
+        return self.call("device", device=name, request={"op": op, **kwargs})
 
     def table_pose_deg(self) -> tuple[float, float]:
         t = self.state()["table"]

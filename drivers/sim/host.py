@@ -21,15 +21,18 @@ async def _main(cfg) -> int:
     from drivers.sim.world import World
 
     world = World(cfg)
-    servers, endpoints = [], {}
+    servers, endpoints, devices = [], {}, {}
     stop = asyncio.Event()
     parent = os.getppid()
     try:
         for dev in cfg.devices:
             srv = create_device(world, dev)
+            if hasattr(srv, "set_fault"):
+                world.attach_device(dev.name, srv)
             endpoints[dev.name] = {"kind": dev.kind, **(await srv.start())}
             servers.append(srv)
-        control = ControlServer(world, endpoints, stop.set)
+            devices[dev.name] = srv
+        control = ControlServer(world, endpoints, stop.set, devices)
         ctl_ep = await control.start()
         servers.append(control)
     except Exception as exc:  # noqa: BLE001 - reported to the launcher as one line

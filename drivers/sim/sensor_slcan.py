@@ -26,12 +26,22 @@ Inside, per TCP connection (one adapter on one bus with one sensor):
 Each unit's truth (serial, true intrinsics, mount, targets) is written as a RESULT.json-style
 document to ``truth_path`` (``host.calibration.obsio.parse_result_json`` reads it).
 
-Faults, from the options' ``faults`` list, the device's own control port (endpoint key
-``control_port``: the JSON-lines protocol of :mod:`drivers.sim.control`, ops below) or the host's
-comm faults (``world.set_fault`` with ``device`` = this device's name: ``drop`` = one response CAN
-frame lost, ``garbage`` = one corrupted, ``delay`` = reply late, ``short`` = only the first CAN
-frame of the next response is sent (a multi-frame response stops after its first frame),
-``lost_comms`` = the sensor falls silent, ``exception`` = a negative response with NRC ``code``):
+Faults and control. ONE control client drives every fault: the simulator host's channel.
+
+* The host's comm faults (``set_fault`` with ``device`` = this device's name): ``drop`` = one
+  response CAN frame lost, ``garbage`` = one corrupted, ``delay`` = reply late, ``short`` = only the
+  first CAN frame of the next response is sent (a multi-frame response stops after its first
+  frame), ``lost_comms`` = the sensor falls silent, ``exception`` = a negative response with NRC
+  ``code``.
+* The host's device faults (:data:`drivers.sim.config.DEVICE_FAULTS`, ``device`` = this device's
+  name, ``count`` 1 unless given): ``sensor_reset`` (= SensorFault ``reset``), ``power_cut``,
+  ``frame_loss`` (= ``drop_frames``), ``frame_corruption`` (= ``corrupt_frames``),
+  ``adapter_lost``; same fields as below. The host's ``clear_faults`` and ``reset`` clear this
+  device's faults too.
+* This device's own ops, through the host as ``{"op": "device", "device": NAME, "request": {"op":
+  ...}}`` (``ControlClient.device(NAME, op, ...)``), or on the device's own control port (endpoint
+  key ``control_port``, the same JSON-lines protocol of :mod:`drivers.sim.control`); the options'
+  ``faults`` list arms SensorFaults at start:
 
     ping | state | truth | power_cycle | clear_faults | set_fault {"fault": SensorFault}
 
@@ -56,7 +66,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from drivers.can_bus import frame_time_s
-from drivers.sim.control import ControlServer
+from drivers.sim.control import JsonLinesServer
 from drivers.sim.slcan import OK, SlcanAdapterState, SlcanFrame, SlcanLineError, parse_frame
 
 log = logging.getLogger(__name__)
@@ -228,11 +238,14 @@ class SimulatedSensor:
         return self._clock_ms(), [np.ascontiguousarray(p, dtype=np.uint16) for p in frame.window_pixels]
 
     # -- faults
-    def set_fault(self, spec) -> None:
+    def set_fault(self, spec) -> dict:
+        """Arm a SensorFault (or its dict); returns its fault-table entry."""
         spec = SensorFault.model_validate(spec)
         if spec.kind == "power_cut" and spec.sid is None:
             spec = spec.model_copy(update={"sid": 0x31})
-        self.faults.append({"spec": spec, "left": spec.count, "seen": 0})
+        entry = {"spec": spec, "left": spec.count, "seen": 0}
+        self.faults.append(entry)
+        return entry
 
     def clear_faults(self) -> None:
         self.faults.clear()
@@ -544,7 +557,7 @@ class SensorSlcanDevice:
     async def start(self) -> dict:
         host = self.world.cfg.host
         self._server = await asyncio.start_server(self._serve, host, 0)
-        self._control = _SensorControl(self)
+        self._control = JsonLinesServer(host, self.control)
         control_ep = await self._control.start()
         port = self._server.sockets[0].getsockname()[1]
         if self.opt.heartbeat:
@@ -592,7 +605,10 @@ class SensorSlcanDevice:
                 except (ConnectionError, RuntimeError):
                     pass
 
-    def _control_op(self, req: dict):
+    # -- control (the device port, and the host's {"op": "device", "device": NAME, "request": ...})
+    def control(self, req: dict):
+        """One control op (module docstring): ping, state, truth, power_cycle, clear_faults,
+        set_fault {"fault": SensorFault}."""
         op, s = req.get("op"), self.sensor
         if op == "ping":
             return "pong"
@@ -607,28 +623,47 @@ class SensorSlcanDevice:
                 c.rx.clear()
             return None
         if op == "set_fault":
-            s.set_fault(req["fault"])
-            if s.fault("adapter_lost") is not None:
-                for c in list(self._conns):
-                    c.closed = True
-                    c.writer.close()
-                s.consume(s.fault("adapter_lost"))
+            self._arm(s.set_fault(req["fault"]))
             return None
         if op == "clear_faults":
             s.clear_faults()
             return None
-        raise ValueError(f"unknown op {op!r}")
+        raise ValueError(f"unknown op {op!r} (ops: ping, state, truth, power_cycle, clear_faults, set_fault)")
+
+    # -- the host's device faults (drivers.sim.config.DEVICE_FAULTS), routed by World.attach_device
+    def set_fault(self, spec) -> None:
+        """A host FaultSpec of a device kind, as the equivalent :class:`SensorFault`."""
+        kind = _HOST_FAULT_KINDS.get(spec.kind)
+        if kind is None:
+            raise ValueError(f"sensor {self.name!r} does not take fault {spec.kind!r} "
+                             f"(takes: {', '.join(sorted(_HOST_FAULT_KINDS))})")
+        fields = {"kind": kind, "count": spec.count}
+        if kind in ("reset", "power_cut"):
+            fields.update(sid=spec.sid, skip=spec.skip)
+        if kind == "reset":
+            fields["when"] = spec.when
+        if kind == "power_cut":
+            fields.update(n_byte_ops=spec.n_byte_ops, cut_mode=spec.cut_mode)
+        if kind in ("drop_frames", "corrupt_frames"):
+            fields["after"] = spec.after
+        self._arm(self.sensor.set_fault(fields))
+
+    def clear_faults(self) -> None:
+        self.sensor.clear_faults()
+
+    def _arm(self, entry: dict) -> None:
+        """An adapter_lost fault acts at once if an adapter is connected (every connection
+        closes), else on the next connection."""
+        if entry["spec"].kind == "adapter_lost" and self._conns:
+            for c in list(self._conns):
+                c.closed = True
+                c.writer.close()
+            self.sensor.consume(entry)
 
 
-class _SensorControl(ControlServer):
-    """The device's own control port: the host's JSON-lines protocol with the sensor's ops."""
-
-    def __init__(self, device: SensorSlcanDevice):
-        super().__init__(device.world, {}, lambda: None)
-        self.device = device
-
-    async def _dispatch(self, req: dict):
-        return self.device._control_op(req)
+#: host FaultSpec kind -> SensorFault kind
+_HOST_FAULT_KINDS = {"sensor_reset": "reset", "power_cut": "power_cut", "frame_loss": "drop_frames",
+                     "frame_corruption": "corrupt_frames", "adapter_lost": "adapter_lost"}
 
 
 def create_device(world, dev) -> SensorSlcanDevice:

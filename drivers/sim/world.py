@@ -8,6 +8,8 @@ Stable accessors (used by every device server, and by the sensor simulator; see 
     world.heater_temp_c(target)      plate temperature of target 1..3 (heated by supply channel i)
     world.heater_on(target)          True when supply channel ``target`` delivers power
     world.comm_fault(device)         the communication fault to apply to one reply (or None)
+    world.attach_device(name, dev)   route the device fault kinds (config.DEVICE_FAULTS) naming
+                                     ``name`` to ``dev.set_fault(spec)`` / ``dev.clear_faults()``
 
 Everything runs on the host's single asyncio loop; a re-entrant lock still guards the state so a
 device that uses a thread (e.g. a bus adapter) may call the accessors safely.
@@ -19,7 +21,7 @@ import threading
 import numpy as np
 
 from drivers.sim.clock import VirtualClock
-from drivers.sim.config import COMM_FAULTS, FaultSpec, SimConfig
+from drivers.sim.config import COMM_FAULTS, DEVICE_FAULTS, FaultSpec, SimConfig
 from drivers.sim.heater import HeaterBank
 from drivers.sim.motion import Axis
 
@@ -29,6 +31,9 @@ class World:
         self.cfg = cfg
         self.clock = VirtualClock(cfg.time_scale)
         self.lock = getattr(self, "lock", None) or threading.RLock()
+        #: devices that take device faults (kept across reset(); see attach_device)
+        self.devices: dict = getattr(self, "devices", None) or {}
+        self._pending_device_faults: list[FaultSpec] = []
         rng = np.random.default_rng(cfg.seed)
         self.axes = {"x": Axis("x", cfg.table.x, rng), "z": Axis("z", cfg.table.z, rng)}
         self.heaters = HeaterBank(cfg.heaters)
@@ -40,7 +45,19 @@ class World:
     def reset(self) -> None:
         """Back to the power-on state of the same config (clock at 0, faults cleared, not homed)."""
         with self.lock:
+            for dev in self.devices.values():
+                dev.clear_faults()
             self.__init__(self.cfg)
+
+    def attach_device(self, name: str, device) -> None:
+        """Route the device faults naming ``name`` to ``device`` (``set_fault(FaultSpec)``,
+        ``clear_faults()``); faults of the config given before the device existed go to it now."""
+        with self.lock:
+            self.devices[name] = device
+            pending = [f for f in self._pending_device_faults if f.device == name]
+            self._pending_device_faults = [f for f in self._pending_device_faults if f.device != name]
+            for spec in pending:
+                device.set_fault(spec)
 
     # ---------------------------------------------------------------------------- stable accessors
     def table_pose_deg(self) -> tuple[float, float]:
@@ -149,8 +166,19 @@ class World:
     def set_fault(self, spec: FaultSpec | dict) -> None:
         spec = FaultSpec.model_validate(spec)
         with self.lock:
-            self.fault_log.append(spec.kind)
             t = self.clock.now_s()
+            if spec.kind in DEVICE_FAULTS:
+                dev = self.devices.get(spec.device)
+                if dev is not None:
+                    dev.set_fault(spec)         # ValueError if the device does not take this kind
+                elif spec in self.cfg.faults and spec.device in {d.name for d in self.cfg.devices}:
+                    self._pending_device_faults.append(spec)    # from the config, before start
+                else:
+                    raise ValueError(f"fault {spec.kind!r}: device {spec.device!r} takes no device "
+                                     f"faults (devices that do: {', '.join(sorted(self.devices)) or 'none'})")
+                self.fault_log.append(spec.kind)
+                return
+            self.fault_log.append(spec.kind)
             if spec.kind in COMM_FAULTS:
                 self.comm_faults.append({"spec": spec, "left": spec.count})
             elif spec.kind in {"stall", "following_error", "limit_hit"}:
@@ -165,10 +193,12 @@ class World:
                 self.heaters.plates[spec.target].unstable = True
 
     def clear_faults(self) -> None:
-        """Remove every injected fault not yet triggered, and the 'never_stable' swings. Latched
-        device faults (axis fault bits, supply trips) stay: the driver clears them like on hardware."""
+        """Remove every injected fault not yet triggered (also the attached devices' own), and the
+        'never_stable' swings. Latched device faults (axis fault bits, supply trips) stay: the driver clears them like on hardware."""
         with self.lock:
             self.comm_faults.clear()
+            for dev in self.devices.values():
+                dev.clear_faults()
             for a in self.axes.values():
                 a.armed.clear()
             for c in self.heaters.channels.values():

@@ -15,7 +15,7 @@ from drivers import registry
 from drivers.errors import CommsError, DriverConfigError, DriverTimeout, ProtocolError
 from drivers.interfaces import StoreStatus, Window
 from drivers.sensor_can import SensorReset
-from drivers.sim.control import ControlClient
+from drivers.sim.control import ControlClient, ControlError
 from drivers.sim.launcher import start_simulators
 
 SERIAL = "IRHS-T-0001"
@@ -52,15 +52,13 @@ def make_sensor(sim, url_key="url", **extra):
 
 
 @pytest.fixture
-def sensor(sim, sctl):
-    sctl.call("clear_faults")
-    sim.control.clear_faults()
-    sctl.call("power_cycle")
+def sensor(sim):
+    sim.control.clear_faults()                  # the sensor's own faults too
+    sim.control.device("sensor", "power_cycle")
     sim.control.advance(1.0)          # the unit has been up for a second when the tester connects
     drv = make_sensor(sim)
     with drv:
         yield drv
-    sctl.call("clear_faults")
     sim.control.clear_faults()
 
 
@@ -199,31 +197,32 @@ def test_upload_commit_readback_and_onboard_model(sensor):
 
 
 # ------------------------------------------------------------------------------------------ faults
-def test_lost_frame_is_recovered_by_repeating_the_block(sensor, sctl):
-    sctl.call("set_fault", fault={"kind": "drop_frames", "count": 1, "after": 40})
+def test_lost_frame_is_recovered_by_repeating_the_block(sensor, sim):
+    sim.control.set_fault("frame_loss", device="sensor", count=1, after=40)
     fr = sensor.capture([Window(0, 0, 64, 32)])          # 4 KB: two TransferData blocks
     assert fr.window_pixels[0].shape == (32, 64)
-    assert sctl.call("state")["stats"]["dropped"] == 1
+    assert sim.control.device("sensor", "state")["stats"]["dropped"] == 1
 
 
-def test_persistent_frame_loss_times_out_then_unit_answers(sensor, sctl):
-    sctl.call("set_fault", fault={"kind": "drop_frames", "count": None, "after": 10})
+def test_persistent_frame_loss_times_out_then_unit_answers(sensor, sim):
+    sim.control.set_fault("frame_loss", device="sensor", count=None, after=10)
     with pytest.raises(DriverTimeout, match="TransferData"):
         sensor.capture([Window(0, 0, 64, 32)])
-    sctl.call("clear_faults")
+    sim.control.clear_faults()
     assert sensor.capture([Window(0, 0, 8, 8)]).window_pixels[0].shape == (8, 8)
 
 
-def test_corrupted_frames_are_reported(sensor, sctl):
-    sctl.call("set_fault", fault={"kind": "corrupt_frames", "count": None, "after": 10})
+def test_corrupted_frames_are_reported(sensor, sim):
+    sim.control.set_fault("frame_corruption", device="sensor", count=None, after=10)
     with pytest.raises(DriverTimeout, match="garbled"):
         sensor.capture([Window(0, 0, 32, 32)])
-    sctl.call("clear_faults")
-    sctl.call("set_fault", fault={"kind": "corrupt_frames", "count": 1, "after": 10})
+    sim.control.clear_faults()
+    sim.control.set_fault("frame_corruption", device="sensor", after=10)      # count 1 by default
     assert sensor.capture([Window(0, 0, 32, 32)]).window_pixels[0].shape == (32, 32)
 
 
 def test_delayed_reply_times_out_and_next_request_works(sensor, sctl):
+    """Through the device's own control port (kept for clients that hold it, e.g. the station tests)."""
     sctl.call("set_fault", fault={"kind": "delay", "delay_s": 2 * P2_S, "count": 1})
     with pytest.raises(DriverTimeout, match="no response"):
         sensor.identify()
@@ -240,12 +239,12 @@ def test_lost_comms_is_a_timeout(sensor, sctl):
     assert sensor.identify().serial == SERIAL
 
 
-def test_adapter_lost_is_a_comms_error(sim, sctl):
-    sctl.call("power_cycle")
+def test_adapter_lost_is_a_comms_error(sim):
+    sim.control.device("sensor", "power_cycle")
     drv = make_sensor(sim)
     with drv:
         assert drv.identify().serial == SERIAL
-        sctl.call("set_fault", fault={"kind": "adapter_lost"})
+        sim.control.set_fault("adapter_lost", device="sensor")
         with pytest.raises(CommsError) as e:
             drv.identify()
         assert not isinstance(e.value, DriverTimeout) or "adapter" in str(e.value)
@@ -269,10 +268,60 @@ def test_host_comm_faults_apply_to_the_sensor(sensor, sim):
     with pytest.raises(DriverTimeout, match="garbled"):
         sensor.identify()
     assert sensor.identify().serial == SERIAL
+    sim.control.set_fault("lost_comms", device="sensor")
+    with pytest.raises(DriverTimeout):
+        sensor.identify()
+    assert sensor.safe_state()                      # the problem is reported, not raised
+    sim.control.clear_faults()
+    assert sensor.identify().serial == SERIAL
 
 
-def test_reset_during_frame_transfer(sensor, sctl):
-    sctl.call("set_fault", fault={"kind": "reset", "sid": 0x36, "skip": 1})
+def test_host_channel_drives_the_sensor(sensor, sim, sctl, truth_path):
+    """One control client (the host's) reaches the sensor's own ops and clears its faults, also
+    those set on the device port; bad requests are refused with a message naming what is wrong."""
+    assert sim.control.device("sensor", "ping") == "pong"
+    assert sim.control.device("sensor", "truth") == json.loads(truth_path.read_text())
+    sctl.call("set_fault", fault={"kind": "silent", "count": None})
+    assert sim.control.device("sensor", "state")["faults"][0]["kind"] == "silent"
+    sim.control.clear_faults()
+    assert sim.control.device("sensor", "state")["faults"] == []
+    assert sensor.identify().serial == SERIAL
+    with pytest.raises(ControlError, match="no simulated device 'nope'"):
+        sim.control.device("nope", "state")
+    with pytest.raises(ControlError, match="unknown op 'fly'"):
+        sim.control.device("sensor", "fly")
+    with pytest.raises(ControlError, match="needs 'sid'"):
+        sim.control.set_fault("sensor_reset", device="sensor")
+    with pytest.raises(ControlError, match="needs 'device'"):
+        sim.control.set_fault("power_cut")
+    with pytest.raises(ControlError, match="takes no device faults"):
+        sim.control.set_fault("frame_loss", device="nope")
+    assert sim.control.device("sensor", "state")["faults"] == []
+
+
+def test_sensor_fault_from_the_config_through_the_host(tmp_path):
+    """A device fault in the SimConfig's ``faults:`` reaches the sensor when it starts: the first
+    capture request (RoutineControl) reboots the unit; the driver says so and the unit answers."""
+    dev = {"kind": "sensor_slcan", "name": "s", "serial": "IRHS-CF-01", "heartbeat": False}
+    cfg = {"time_scale": 0, "devices": [dev],
+           "faults": [{"kind": "sensor_reset", "device": "s", "sid": 0x31}]}
+    with start_simulators(cfg) as s_sim:
+        armed = s_sim.control.device("s", "state")["faults"]
+        assert [(f["kind"], f["sid"], f["left"]) for f in armed] == [("reset", 0x31, 1)]
+        ep = s_sim.endpoint("s")
+        settings = {"interface": "slcan", "channel": ep["url"], "key_source": "demo", "p2_timeout_s": P2_S}
+        with registry.create("sensor", "uds_can", settings) as drv:
+            with pytest.raises(SensorReset, match="during capture"):
+                drv.capture([Window(0, 0, 8, 8)])
+            assert drv.capture([Window(0, 0, 8, 8)]).window_pixels[0].shape == (8, 8)
+            assert drv.safe_state() == []            # back in the default session
+        assert s_sim.control.device("s", "state")["stats"]["power_cycles"] == 1
+        s_sim.control.reset()                       # the world's reset re-arms the config's faults
+        assert len(s_sim.control.device("s", "state")["faults"]) == 1
+
+
+def test_reset_during_frame_transfer(sensor, sim):
+    sim.control.set_fault("sensor_reset", device="sensor", sid=0x36, skip=1)
     with pytest.raises(SensorReset) as e:
         sensor.capture([Window(0, 0, 64, 32)])
     assert "frame readout" in e.value.during and e.value.fault == "sensor_reset"
@@ -281,9 +330,9 @@ def test_reset_during_frame_transfer(sensor, sctl):
     assert fr.window_pixels[0].shape == (16, 16)
 
 
-def test_reset_at_capture_request(sensor, sctl):
+def test_reset_at_capture_request(sensor, sim):
     sensor.capture([Window(0, 0, 8, 8)])
-    sctl.call("set_fault", fault={"kind": "reset", "sid": 0x31})
+    sim.control.set_fault("sensor_reset", device="sensor", sid=0x31)
     with pytest.raises(SensorReset, match="during capture"):
         sensor.capture([Window(0, 0, 8, 8)])
     assert sensor.capture([Window(0, 0, 8, 8)]).window_pixels[0].shape == (8, 8)
@@ -341,9 +390,9 @@ def _check_outcome(sensor, out, old, new):
 
 
 @pytest.mark.parametrize("label,sid,skip,when,expect", RESET_STEPS, ids=[s[0] for s in RESET_STEPS])
-def test_upload_with_reset_at_each_step(sensor, sctl, old_block, label, sid, skip, when, expect):
+def test_upload_with_reset_at_each_step(sensor, sim, old_block, label, sid, skip, when, expect):
     new = block_for(SERIAL, f"run-new-{label}", u0=197.0)
-    sctl.call("set_fault", fault={"kind": "reset", "sid": sid, "skip": skip, "when": when})
+    sim.control.set_fault("sensor_reset", device="sensor", sid=sid, skip=skip, when=when)
     out = sensor.upload_block(new)
     assert out.reset_during is not None
     assert out.kept == expect
@@ -351,9 +400,9 @@ def test_upload_with_reset_at_each_step(sensor, sctl, old_block, label, sid, ski
 
 
 @pytest.mark.parametrize("n_byte_ops,cut_mode", POWER_CUTS, ids=[f"{n}-mode{m}" for n, m in POWER_CUTS])
-def test_upload_with_power_cut_during_commit(sensor, sctl, old_block, n_byte_ops, cut_mode):
+def test_upload_with_power_cut_during_commit(sensor, sim, old_block, n_byte_ops, cut_mode):
     new = block_for(SERIAL, f"run-cut-{n_byte_ops}-{cut_mode}", u0=197.5)
-    sctl.call("set_fault", fault={"kind": "power_cut", "n_byte_ops": n_byte_ops, "cut_mode": cut_mode})
+    sim.control.set_fault("power_cut", device="sensor", n_byte_ops=n_byte_ops, cut_mode=cut_mode)
     out = sensor.upload_block(new)
     assert out.reset_during == "commit"
     print(f"power cut after {n_byte_ops} byte ops (mode {cut_mode}): unit kept the {out.kept} block")
@@ -364,14 +413,14 @@ def test_upload_with_power_cut_during_commit(sensor, sctl, old_block, n_byte_ops
     assert out.kept == ("new" if n_byte_ops >= commit_byte_ops else "old")
 
 
-def test_step_methods_raise_sensor_reset(sensor, sctl):
+def test_step_methods_raise_sensor_reset(sensor, sim):
     """The station runs the upload step by step: each step reports a reboot as SensorReset."""
-    sctl.call("set_fault", fault={"kind": "reset", "sid": 0x10})
+    sim.control.set_fault("sensor_reset", device="sensor", sid=0x10)
     with pytest.raises(SensorReset, match="programming session entry") as e:
         sensor.enter_session("programming")
     assert e.value.state is not None and e.value.fault == "sensor_reset"
     sensor.enter_session("programming")
-    sctl.call("set_fault", fault={"kind": "reset", "sid": 0x27, "skip": 1})
+    sim.control.set_fault("sensor_reset", device="sensor", sid=0x27, skip=1)
     with pytest.raises(SensorReset, match="sendKey"):
         sensor.unlock()
     assert sensor.session() == "default"

@@ -89,6 +89,10 @@ def test_heater_first_order_lag_in_world():
     ({"devices": [{"kind": "table_ascii", "name": "t"}, {"kind": "table_rtu", "name": "t"}]}, "duplicate"),
     ({"faults": [{"kind": "stall"}]}, "needs 'axis'"),
     ({"time_scale": -1}, "greater than or equal"),
+    ({"faults": [{"kind": "sensor_reset", "sid": 0x22}]}, "needs 'device'"),
+    ({"devices": [{"kind": "sensor_slcan", "name": "s"}],
+      "faults": [{"kind": "sensor_reset", "device": "s"}]}, "needs 'sid'"),
+    ({"faults": [{"kind": "drop", "device": "no_such"}]}, "no device 'no_such'"),
 ])
 def test_bad_sim_config_named(cfg, msg):
     with pytest.raises(ValidationError, match=msg):
