@@ -32,8 +32,8 @@ firmware:
 
 test-fw: firmware
 	@if [ -f firmware/CMakeLists.txt ]; then \
-	  cd $(FW_BUILD) && ctest --output-on-failure -j $(JOBS) && \
-	  grep -hE "bad outcomes|invariant violations" Testing/Temporary/LastTest.log || true ; fi
+	  cd $(FW_BUILD) && { ctest --output-on-failure -j $(JOBS); rc=$$?; \
+	  grep -hE "bad outcomes|invariant violations" Testing/Temporary/LastTest.log; exit $$rc; } ; fi
 
 test-py: venv firmware
 	$(VPY) -m pytest -q
