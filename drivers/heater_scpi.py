@@ -83,10 +83,10 @@ class ScpiSupply(HeaterBase):
         reply = self._link.query(cmd)
         try:
             return float(reply)
-        except ValueError:
+        except ValueError as exc:
             self._link.close()
             raise CommsError(f"{cmd!r}: malformed reply {reply!r} (expected a number)",
-                             device=self.name) from None
+                             device=self.name) from exc
 
     def _flag(self, cmd: str) -> bool:
         reply = self._link.query(cmd).upper()
@@ -120,9 +120,9 @@ class ScpiSupply(HeaterBase):
         applied = self._link.query(f"APPL? CH{channel}")
         try:
             v_set, i_set = (float(x) for x in applied.split(","))
-        except ValueError:
+        except ValueError as exc:
             self._link.close()
-            raise CommsError(f"APPL? CH{channel}: malformed reply {applied!r}", device=self.name) from None
+            raise CommsError(f"APPL? CH{channel}: malformed reply {applied!r}", device=self.name) from exc
         ovp, ocp = self._number("VOLT:PROT?"), self._number("CURR:PROT?")
         tripped = "ovp" if self._flag("VOLT:PROT:TRIP?") else "ocp" if self._flag("CURR:PROT:TRIP?") else None
         return ChannelReading(

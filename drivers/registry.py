@@ -29,9 +29,9 @@ BACKENDS: dict[str, dict[str, tuple[str, str]]] = {
 def driver_class(role: str, name: str):
     try:
         module_name, class_name = BACKENDS[role][name]
-    except KeyError:
+    except KeyError as exc:
         known = ", ".join(sorted(BACKENDS.get(role, {}))) or "none"
-        raise DriverConfigError(f"unknown {role} driver {name!r} (known: {known})") from None
+        raise DriverConfigError(f"unknown {role} driver {name!r} (known: {known})") from exc
     try:
         module = importlib.import_module(module_name)
     except ImportError as exc:
@@ -56,5 +56,5 @@ def create(role: str, name: str, settings):
         except ValidationError as exc:
             first = exc.errors()[0]
             loc = ".".join(str(p) for p in first["loc"]) or "settings"
-            raise DriverConfigError(f"{role} driver {name!r}: settings.{loc}: {first['msg']}") from None
+            raise DriverConfigError(f"{role} driver {name!r}: settings.{loc}: {first['msg']}") from exc
     return cls(settings)

@@ -515,9 +515,9 @@ class CanSensor(SensorUnderTest):
                                     f"secrets must be kept outside it", device=self.name)
         try:
             doc = json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
+        except FileNotFoundError as exc:
             raise DriverConfigError(f"key store {path} not found (set key_store_path or ${KEY_STORE_ENV})",
-                                    device=self.name) from None
+                                    device=self.name) from exc
         except (OSError, ValueError) as exc:
             raise DriverConfigError(f"key store {path} unreadable: {exc}", device=self.name) from exc
         keys = doc.get("units", doc) if isinstance(doc, dict) else {}

@@ -36,8 +36,8 @@ def register_device_kind(kind: str, module: str, factory: str, options_model: st
 def _load(kind: str):
     try:
         module_name, factory_name, options_name = DEVICE_KINDS[kind]
-    except KeyError:
-        raise ValueError(f"unknown device kind {kind!r} (known: {', '.join(sorted(DEVICE_KINDS))})") from None
+    except KeyError as exc:
+        raise ValueError(f"unknown device kind {kind!r} (known: {', '.join(sorted(DEVICE_KINDS))})") from exc
     try:
         module = importlib.import_module(module_name)
     except ImportError as exc:
@@ -54,7 +54,7 @@ def validate_device(dev, where: str = "device") -> None:
         except ValidationError as exc:
             first = exc.errors()[0]
             loc = ".".join(str(p) for p in first["loc"])
-            raise ValueError(f"{where} ({dev.name}, kind {dev.kind}): option {loc!r}: {first['msg']}") from None
+            raise ValueError(f"{where} ({dev.name}, kind {dev.kind}): option {loc!r}: {first['msg']}") from exc
 
 
 def create_device(world, dev):

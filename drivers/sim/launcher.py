@@ -43,8 +43,8 @@ class SimHandle:
     def endpoint(self, name: str) -> dict:
         try:
             return self.endpoints[name]
-        except KeyError:
-            raise KeyError(f"no simulated device {name!r} (have: {', '.join(self.endpoints)})") from None
+        except KeyError as exc:
+            raise KeyError(f"no simulated device {name!r} (have: {', '.join(self.endpoints)})") from exc
 
     def driver_settings(self, name: str, *, buffered: bool = False) -> tuple[str, str, dict]:
         """``(role, driver, settings)`` that connect the real driver to simulated device ``name``;

@@ -209,10 +209,13 @@ class SimulatedSensor:
                       "bus_time_periodic_s": 0.0, "requests": 0, "captures": 0, "power_cycles": 0, "dropped": 0, "corrupted": 0,
                       "malformed_lines": 0}
         self.last_capture: dict | None = None
-        if opt.truth_path:
-            path = Path(opt.truth_path)
+
+    def write_truth(self) -> None:
+        """Write the unit's truth document to ``truth_path`` (if set); called by the device's start()."""
+        if self.opt.truth_path:
+            path = Path(self.opt.truth_path)
             path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(json.dumps(truth_document(opt.serial, self.model, self.extrinsics), indent=2)
+            path.write_text(json.dumps(truth_document(self.opt.serial, self.model, self.extrinsics), indent=2)
                             + "\n", encoding="utf-8")
 
     # -- firmware callbacks
@@ -556,6 +559,7 @@ class SensorSlcanDevice:
 
     async def start(self) -> dict:
         host = self.world.cfg.host
+        self.sensor.write_truth()
         self._server = await asyncio.start_server(self._serve, host, 0)
         self._control = JsonLinesServer(host, self.control)
         control_ep = await self._control.start()

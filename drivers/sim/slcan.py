@@ -64,8 +64,8 @@ def parse_frame(line: str) -> SlcanFrame:
     try:
         ident = int(line[1:1 + id_len], 16)
         dlc = int(line[1 + id_len], 16)
-    except (ValueError, IndexError):
-        raise SlcanLineError(f"bad id or DLC in {line!r}") from None
+    except (ValueError, IndexError) as exc:
+        raise SlcanLineError(f"bad id or DLC in {line!r}") from exc
     fd = kind in ("d", "D", "b", "B")
     if (not fd and dlc > 8) or ident > (0x1FFFFFFF if extended else 0x7FF):
         raise SlcanLineError(f"bad id or DLC in {line!r}")
@@ -75,8 +75,8 @@ def parse_frame(line: str) -> SlcanFrame:
         raise SlcanLineError(f"{line!r}: DLC says {n} bytes, line carries {len(hexdata) / 2:g}")
     try:
         data = bytes.fromhex(hexdata)
-    except ValueError:
-        raise SlcanLineError(f"bad hex data in {line!r}") from None
+    except ValueError as exc:
+        raise SlcanLineError(f"bad hex data in {line!r}") from exc
     return SlcanFrame(ident, data, extended, fd, kind in ("b", "B"))
 
 

@@ -47,7 +47,7 @@ def load_sim_config(path: str | None):
         with open(path, encoding="utf-8") as fh:
             text = fh.read()
     except OSError as exc:
-        raise InputError(f"cannot read: {exc.strerror}", path=path) from None
+        raise InputError(f"cannot read: {exc.strerror}", path=path) from exc
     from host.station.yamlload import line_of, load_yaml, plain
 
     top = load_yaml(text, path) or {}
@@ -63,7 +63,7 @@ def load_sim_config(path: str | None):
         bad = first.get("input")
         raise ConfigError(first["msg"], path=path, field=".".join(str(p) for p in loc) or None,
                           value=None if isinstance(bad, (dict, list)) else bad,
-                          line=line_of(top, loc)) from None
+                          line=line_of(top, loc)) from exc
 
 
 def _up(args) -> int:
@@ -85,7 +85,7 @@ def _up(args) -> int:
     try:
         handle = start_simulators(cfg)
     except SimStartError as exc:
-        raise StationError(str(exc)) from None
+        raise StationError(str(exc)) from exc
     try:
         print(f"simulator host pid {handle.pid}, time_scale {cfg.time_scale}")
         for name, ep in handle.endpoints.items():
@@ -120,15 +120,15 @@ def _status(args) -> int:
     try:
         with open(args.state_file, encoding="utf-8") as fh:
             info = json.load(fh)
-    except FileNotFoundError:
-        raise InputError("no simulator running (start one with `irhs sim up`)", path=args.state_file) from None
+    except FileNotFoundError as exc:
+        raise InputError("no simulator running (start one with `irhs sim up`)", path=args.state_file) from exc
     except (OSError, ValueError) as exc:
-        raise InputError(f"unreadable state file: {exc}", path=args.state_file) from None
+        raise InputError(f"unreadable state file: {exc}", path=args.state_file) from exc
     client = ControlClient(info["control"]["host"], info["control"]["port"], timeout_s=5)
     try:
         st = client.state()
     except ControlError as exc:
-        raise StationError(f"{exc} (stale state file {args.state_file}?)") from None
+        raise StationError(f"{exc} (stale state file {args.state_file}?)") from exc
     finally:
         client.close()
     if args.json:

@@ -59,6 +59,11 @@ def sensor(sim):
     drv = make_sensor(sim)
     with drv:
         yield drv
+        sim.control.clear_faults()
+        # after whatever fault the test injected: once the fault is gone the driver brings the
+        # unit to its safe state (default session, no staged block)
+        assert drv.safe_state() == []
+        assert drv.session() == "default"
     sim.control.clear_faults()
 
 
