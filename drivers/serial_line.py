@@ -96,8 +96,8 @@ class LineLink:
                 self._fail(CommsError, f"{line!r}: reply cut short (no line end): {buf!r}")
             try:
                 text = buf[: -len(self.eol_in)].decode("ascii").strip()
-            except UnicodeDecodeError:
-                self._fail(CommsError, f"{line!r}: garbled reply {buf!r}")
+            except UnicodeDecodeError as exc:
+                self._fail(CommsError, f"{line!r}: garbled reply {buf!r}", exc)
             if any(ord(c) < 32 for c in text):
                 self._fail(CommsError, f"{line!r}: garbled reply {buf!r}")
             return text

@@ -52,6 +52,7 @@ class AsciiTable(TableBase):
                                 device=self.name)
         if pattern is None:
             if reply != "OK":
+                self._link.close()         # a reply out of step: reopen, so it is not read as the next answer
                 raise CommsError(f"{cmd!r}: malformed reply {reply!r} (expected OK)", device=self.name)
             return None
         m = pattern.fullmatch(reply)

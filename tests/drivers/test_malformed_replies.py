@@ -21,6 +21,7 @@ class Twin:
         self.sock = socket.create_server(("127.0.0.1", 0))
         self.port = self.sock.getsockname()[1]
         self._stop = False
+        self.accepted = 0                  # connections accepted so far
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
 
@@ -31,6 +32,7 @@ class Twin:
                 conn, _ = self.sock.accept()
             except OSError:
                 continue
+            self.accepted += 1
             with conn:
                 conn.settimeout(0.2)
                 buf = b""
@@ -156,3 +158,26 @@ def test_scpi_supply_malformed(twin, query, reply):
             s.set_protection(1, 13.0, 1.5)
             s.read(1)
     assert "supply" in str(err.value)
+
+
+def test_ascii_table_command_reply_out_of_step_reopens_the_link(twin):
+    """A command answered with something other than OK: CommsError naming the command, and the
+    link is reopened, so the next query reads its own reply (the twin counts connections)."""
+    def answer(line):
+        if line == b"*IDN?":
+            return b"X,RT2-ASCII,1,1\r\n"
+        if line == b"STOP":
+            return b"POS 0 0\r\n"                    # a reply out of step
+        if line == b"STAT?":
+            return b"STAT 0033 00 00\r\n"
+        if line == b"POS?":
+            return b"POS 100 -200\r\n"
+        return b"ERR 1 unknown\r\n"
+    t = twin(answer, line=True)
+    with registry.create("table", "ascii", {"port": f"socket://127.0.0.1:{t.port}", "timeout_s": 0.3}) as tb:
+        with pytest.raises(CommsError, match="'STOP': malformed reply 'POS 0 0'") as err:
+            tb.stop()
+        assert "table" in str(err.value)
+        assert t.accepted == 1
+        assert tb.position() == pytest.approx((0.01, -0.02))
+        assert t.accepted == 2                       # a fresh connection after the bad reply
