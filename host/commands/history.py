@@ -4,7 +4,9 @@ HELP = "show a unit's history (runs, verdicts, coefficient sets, uploads)"
 
 
 def add_arguments(parser):
-    parser.add_argument("serial", metavar="SERIAL")
+    parser.add_argument("serial", metavar="SERIAL",
+                        help="unit serial; a serial with no runs in the database is an input "
+                             "error (exit 2)")
     parser.add_argument("--config", default="station_config/sim.yaml",
                         help="station config (for the database location)")
     parser.add_argument("--database", metavar="FILE", help="SQLite store (overrides the config)")
@@ -13,6 +15,7 @@ def add_arguments(parser):
 
 def run(args) -> int:
     import json
+    import sqlite3
     from pathlib import Path
 
     from host.errors import InputError
@@ -26,20 +29,22 @@ def run(args) -> int:
         db = Path(load_config(args.config, check_drivers=False).config.station.database)
     if not db.is_file():
         raise InputError("no results database", path=str(db))
-    store = Store(db)
+    store = Store(db, readonly=True)        # history only reads: never creates or migrates tables
     try:
         runs = [dict(r) for r in store.runs_of(args.serial)]
         coeffs = [dict(r) for r in store.coefficient_sets_of(args.serial)]
         ups = [dict(r) for r in store.uploads_of(args.serial)]
+    except sqlite3.Error as exc:            # a valid SQLite file, but not (all of) our schema
+        raise InputError(f"not a results database: {exc}", path=str(db)) from exc
     finally:
         store.close()
+    if not runs:
+        raise InputError("no runs of this unit in the results database", path=str(db),
+                         field="SERIAL", value=args.serial)
     if args.json:
         print(json.dumps({"serial": args.serial, "runs": runs, "coefficient_sets": coeffs,
                           "uploads": ups}, indent=2))
         return 0
-    if not runs:
-        print(f"unit {args.serial}: no runs in {db}")
-        return 1
     print(f"unit {args.serial}: {len(runs)} run(s)")
     for r in runs:
         why = f"  ({r['failure_step']}: {r['failure_message']})" if r["failure_step"] else ""

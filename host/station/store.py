@@ -232,8 +232,24 @@ CREATE TABLE IF NOT EXISTS uploads(id INTEGER PRIMARY KEY AUTOINCREMENT, serial 
 class Store:
     """The SQLite results database. Open once per process; every public write is one transaction."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, readonly: bool = False):
+        """``readonly`` (for readers such as `irhs history`): open an existing database without
+        creating, migrating or writing anything; a file that is not a results database is an
+        InputError naming it."""
         self.path = Path(path)
+        if readonly:
+            self.db = None
+            try:
+                self.db = sqlite3.connect(self.path.resolve().as_uri() + "?mode=ro", uri=True,
+                                          timeout=30, isolation_level=None)
+                self.db.execute("SELECT count(*) FROM sqlite_master").fetchone()
+            except sqlite3.Error as exc:
+                if self.db is not None:
+                    self.db.close()
+                raise InputError(f"not a readable results database: {exc}",
+                                 path=str(self.path)) from exc
+            self.db.row_factory = sqlite3.Row
+            return
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
             self.db = sqlite3.connect(str(self.path), timeout=30, isolation_level=None)

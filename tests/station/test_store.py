@@ -90,7 +90,7 @@ def test_history_cli_errors(tmp_path):
     s.close()
     r = subprocess.run([sys.executable, "-m", "host.cli", "history", "SN9", "--database",
                         str(tmp_path / "db.sqlite")], capture_output=True, text=True)
-    assert r.returncode == 1 and "no runs" in r.stdout
+    assert r.returncode == 2 and "no runs" in r.stderr and "SN9" in r.stderr
     r = subprocess.run([sys.executable, "-m", "host.cli", "history", "SN1", "--database",
                         str(tmp_path / "db.sqlite"), "--json"], capture_output=True, text=True)
     assert r.returncode == 0 and '"outcome": "PASS"' in r.stdout
