@@ -25,7 +25,8 @@ def add_arguments(parser):
     up = sub.add_parser("up", help="start the simulators and print their endpoints")
     up.add_argument("--config", metavar="FILE",
                     help="station config (its `simulator:` key) or a bare SimConfig YAML; "
-                         "default: built-in defaults (time_scale 0, every device kind)")
+                         "default: built-in defaults (time_scale 0, every device kind); an "
+                         "empty FILE is an error")
     up.add_argument("--state-file", default=_default_state_file(), metavar="PATH",
                     help="where to record the running host for `irhs sim status` (default: %(default)s)")
     st = sub.add_parser("status", help="show the running simulator's state")
@@ -48,9 +49,15 @@ def load_sim_config(path: str | None):
             text = fh.read()
     except OSError as exc:
         raise InputError(f"cannot read: {exc.strerror}", path=path) from exc
+    except UnicodeDecodeError as exc:
+        raise InputError(f"not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset "
+                         f"{exc.start})", path=path) from exc
     from host.station.yamlload import line_of, load_yaml, plain
 
-    top = load_yaml(text, path) or {}
+    top = load_yaml(text, path)
+    if top is None:   # most likely a mistake; omit --config for the built-in defaults
+        raise ConfigError("empty config (omit --config to start with the built-in defaults)",
+                          path=path)
     if not isinstance(top, dict):
         raise ConfigError("expected a mapping at the top level", path=path)
     base: tuple = ("simulator",) if "simulator" in top else ()
