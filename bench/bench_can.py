@@ -28,7 +28,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from drivers import registry  # noqa: E402
 from drivers.can_bus import frame_time_s  # noqa: E402
 from drivers.interfaces import Window  # noqa: E402
-from drivers.sim.control import ControlClient  # noqa: E402
 from drivers.sim.launcher import start_simulators  # noqa: E402
 
 WINDOWS = [Window(100, 60, 24, 24), Window(220, 90, 24, 24), Window(160, 200, 24, 24)]
@@ -38,9 +37,10 @@ BUSES = {
 }
 
 
-def measure(sensor, ctl, windows, n):
-    """(median wall s, CAN frames, data bytes, bus time s, image bytes) per capture."""
-    s0 = ctl.call("state")["stats"]
+def measure(sensor, sim, windows, n):
+    """(median wall s, CAN frames, data bytes, bus time s, image bytes) per capture; the unit's
+    counters come through the simulator host's control channel (its ``device`` op)."""
+    s0 = sim.control.device("sensor", "state")["stats"]
     walls = []
     image = 0
     for _ in range(n):
@@ -48,7 +48,7 @@ def measure(sensor, ctl, windows, n):
         fr = sensor.capture(windows)
         walls.append(time.perf_counter() - t0)
         image = fr.pixels.nbytes if fr.pixels is not None else sum(p.nbytes for p in fr.window_pixels)
-    s1 = ctl.call("state")["stats"]
+    s1 = sim.control.device("sensor", "state")["stats"]
     frames = (s1["frames_tx"] + s1["frames_rx"] - s0["frames_tx"] - s0["frames_rx"]) / n
     data = (s1["bytes_tx"] + s1["bytes_rx"] - s0["bytes_tx"] - s0["bytes_rx"]) / n
     bus = (s1["bus_time_s"] - s0["bus_time_s"]) / n
@@ -65,7 +65,6 @@ def main() -> int:
         dev = {"kind": "sensor_slcan", "name": "sensor", "serial": "IRHS-BENCH-01", "heartbeat": False, **bus}
         with start_simulators({"time_scale": 0, "devices": [dev]}) as sim:
             ep = sim.endpoint("sensor")
-            ctl = ControlClient(ep["host"], ep["control_port"])
             for url_key in ("url", "socket_url"):
                 settings = {"interface": "slcan", "channel": ep[url_key], "key_source": "demo",
                             "p2_timeout_s": 5.0, **{k: v for k, v in bus.items() if v is not None}}
@@ -75,10 +74,9 @@ def main() -> int:
                     n_full = args.full if url_key == "url" else 1
                     n_win = args.windowed if url_key == "url" else max(5, args.windowed // 5)
                     for label, wins, n in (("full frame", None, n_full), ("3 windows 24x24", WINDOWS, n_win)):
-                        wall, frames, data, bus_s, image = measure(sensor, ctl, wins, n)
+                        wall, frames, data, bus_s, image = measure(sensor, sim, wins, n)
                         rows.append((bus_name, ep[url_key].split("://")[0], label, n, frames, data, image,
                                      bus_s, wall))
-            ctl.close()
     print("CAN frame readout through drivers/sensor_can.py -> slcan/TCP -> simulated unit (firmware lib)")
     print(f"{'bus':22} {'url':9} {'capture':16} {'n':>3} {'CAN frames':>10} {'data B':>9} {'image B':>8} "
           f"{'bus ms':>8} {'wall ms':>8} {'image kB/s':>10}")
