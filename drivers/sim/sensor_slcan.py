@@ -269,9 +269,11 @@ class SimulatedSensor:
         self.unit.power_cycle()
         self.stats["power_cycles"] += 1
 
+    def armed_faults(self) -> list[dict]:
+        return [dict(f["spec"].model_dump(), left=f["left"]) for f in self.faults]
+
     def state(self) -> dict:
-        return {"serial": self.opt.serial, "stats": dict(self.stats),
-                "faults": [dict(f["spec"].model_dump(), left=f["left"]) for f in self.faults],
+        return {"serial": self.opt.serial, "stats": dict(self.stats), "faults": self.armed_faults(),
                 "last_capture": self.last_capture, "time_s": self.world.clock.now_s()}
 
 
@@ -654,6 +656,10 @@ class SensorSlcanDevice:
 
     def clear_faults(self) -> None:
         self.sensor.clear_faults()
+
+    def armed_faults(self) -> list[dict]:
+        """The SensorFaults armed now (for the host's ``state``)."""
+        return self.sensor.armed_faults()
 
     def _arm(self, entry: dict) -> None:
         """An adapter_lost fault acts at once if an adapter is connected (every connection

@@ -254,7 +254,10 @@ class World:
                 "heaters": {},
                 "faults": {"comm": [dict(e["spec"].model_dump(exclude_none=True), left=e["left"])
                                     for e in self.comm_faults],
-                           "log": list(self.fault_log)},
+                           "log": list(self.fault_log),
+                           # faults armed in the attached devices (e.g. a sensor's reset)
+                           "devices": {n: d.armed_faults() for n, d in self.devices.items()
+                                       if hasattr(d, "armed_faults")}},
             }
             for i in (1, 2, 3):
                 c = self.heaters.channels[i]

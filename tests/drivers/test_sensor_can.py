@@ -288,6 +288,7 @@ def test_host_channel_drives_the_sensor(sensor, sim, sctl, truth_path):
     assert sim.control.device("sensor", "truth") == json.loads(truth_path.read_text())
     sctl.call("set_fault", fault={"kind": "silent", "count": None})
     assert sim.control.device("sensor", "state")["faults"][0]["kind"] == "silent"
+    assert [f["kind"] for f in sim.control.state()["faults"]["devices"]["sensor"]] == ["silent"]
     sim.control.clear_faults()
     assert sim.control.device("sensor", "state")["faults"] == []
     assert sensor.identify().serial == SERIAL
