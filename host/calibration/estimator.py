@@ -24,7 +24,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.optimize import least_squares
 
-from host.calibration.geometry import OFFSET_FORMS, R_C_P, R_P_B
+from host.calibration.geometry import AXIS_ORDERS, OFFSET_FORMS, R_C_P, R_P_B
 from host.calibration.lm import levenberg_marquardt
 from host.calibration.models import EquidistantModel, ScaramuzzaModel, branch_end
 from host.calibration.simulation import CalibrationGuess, Extrinsics, Observations
@@ -59,6 +59,7 @@ class CalibrationOptions:
 
     order: int = 4
     offset_form: str = "printed"
+    axis_order: str = "printed"          # geometry.AXIS_ORDERS
     fixed_z1: float = 10.0
     jacobian: str = "analytic"
     method: str = "dense"
@@ -149,7 +150,8 @@ def identifiable_parameters(n_targets: int, order: int) -> int:
 
 def points_in_camera(ex: Extrinsics, obs: Observations):
     """Eq. 3 for every observation row: (n, 3) target positions in the camera frame."""
-    return _points_in_camera_rpb(ex, R_P_B(obs.omega_x_deg, obs.omega_z_deg), obs.target_idx0)
+    return _points_in_camera_rpb(ex, R_P_B(obs.omega_x_deg, obs.omega_z_deg, ex.axis_order),
+                                 obs.target_idx0)
 
 
 _points_in_camera = points_in_camera     # the name other areas used first
@@ -178,14 +180,16 @@ class _Geometry:
     target's Jacobian columns are nonzero on one contiguous block of rows), the table rotations
     R_P^B of each row and the map B (3n, 3K) with X_P = B @ targets."""
 
-    def __init__(self, obs: Observations, n_targets: int):
+    def __init__(self, obs: Observations, n_targets: int, axis_order: str = "printed"):
+        self.axis_order = axis_order
         tgt = np.asarray(obs.target_idx0, int)
         self.order = np.argsort(tgt, kind="stable")          # internal row i = input row order[i]
         self.inverse = np.argsort(self.order)
         self.n, self.K = len(tgt), n_targets
         tgt_s = tgt[self.order]
         self.bounds = np.searchsorted(tgt_s, np.arange(n_targets + 1))
-        Rpb = R_P_B(np.asarray(obs.omega_x_deg)[self.order], np.asarray(obs.omega_z_deg)[self.order])
+        Rpb = R_P_B(np.asarray(obs.omega_x_deg)[self.order], np.asarray(obs.omega_z_deg)[self.order],
+                    axis_order)
         self.RpbT = np.ascontiguousarray(Rpb.transpose(1, 2, 0))    # [l, j, i] = Rpb_i[l, j]
         B = np.zeros((3, self.n, 3 * n_targets))
         for k in range(n_targets):
@@ -213,10 +217,11 @@ class _Problem:
     _LUT_N = 257
 
     def __init__(self, obs: Observations, n_targets: int, offset_form: str, z1: float,
-                 kind: str, order: int, width: int, height: int, geometry: _Geometry | None = None):
+                 kind: str, order: int, width: int, height: int, geometry: _Geometry | None = None,
+                 axis_order: str = "printed"):
         self.obs, self.K, self.form, self.z1 = obs, n_targets, offset_form, z1
         self.kind, self.order, self.width, self.height = kind, order, width, height
-        geo = self.geo = _Geometry(obs, n_targets) if geometry is None else geometry
+        geo = self.geo = _Geometry(obs, n_targets, axis_order) if geometry is None else geometry
         n = self.n = len(obs)
         self.n_ext = 3 * n_targets - 1 + 6
         self.n_int = 3 if kind == "ideal" else 4 + order
@@ -259,7 +264,7 @@ class _Problem:
         o = 3 * self.K - 1
         ang = np.degrees(x[o:o + 3])
         ex = Extrinsics(tg.reshape(self.K, 3), x[o + 3:o + 6].copy(), float(ang[0]), float(ang[1]),
-                        float(ang[2]), self.form)
+                        float(ang[2]), self.form, self.geo.axis_order)
         ip = x[self.n_ext:]
         if self.kind == "ideal":
             intr = EquidistantModel(float(ip[0]), float(ip[1]), float(ip[2]), self.width, self.height)
@@ -727,6 +732,8 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
     opt = CalibrationOptions() if options is None else options
     if opt.offset_form not in OFFSET_FORMS:
         raise InputError(f"must be one of {OFFSET_FORMS}", field="offset_form", value=opt.offset_form)
+    if opt.axis_order not in AXIS_ORDERS:
+        raise InputError(f"must be one of {AXIS_ORDERS}", field="axis_order", value=opt.axis_order)
     if opt.robust_loss is not None and opt.robust_loss not in ROBUST_LOSSES:
         raise InputError(f"must be one of {ROBUST_LOSSES}", field="robust_loss", value=opt.robust_loss)
     if opt.jacobian not in JACOBIANS:
@@ -746,11 +753,11 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
     targets0 = targets0.copy()
     targets0[0, 2] = opt.fixed_z1
     ex0 = Extrinsics(targets0, np.asarray(guess.camera_xyz, float), float(guess.alpha_deg),
-                     float(guess.beta_deg), float(guess.phi_deg), opt.offset_form)
+                     float(guess.beta_deg), float(guess.phi_deg), opt.offset_form, opt.axis_order)
     W, H = int(guess.width), int(guess.height)
 
     # step 1: ideal model
-    geo = _Geometry(observations, K)
+    geo = _Geometry(observations, K, opt.axis_order)
     p1 = _Problem(observations, K, opt.offset_form, opt.fixed_z1, "ideal", opt.order, W, H, geo)
     x1 = p1.pack(ex0, EquidistantModel(guess.u0, guess.v0, guess.f_px, W, H))
     _check_rank(p1, _generic_point(p1, x1), "step 1")
@@ -764,7 +771,8 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
 
     # step 3: full model
     def step3(obs, ex_start, intr_start, geometry=None):
-        p3 = _Problem(obs, K, opt.offset_form, opt.fixed_z1, "poly", opt.order, W, H, geometry)
+        p3 = _Problem(obs, K, opt.offset_form, opt.fixed_z1, "poly", opt.order, W, H, geometry,
+                      opt.axis_order)
         x3 = p3.pack(ex_start, intr_start)
         return p3, x3
 

@@ -10,6 +10,15 @@ import numpy as np
 
 OFFSET_FORMS = ("printed", "correct")
 
+#: Order of the two table rotations (see docs/CONVENTIONS.md, "Table axis order").
+#: ``"printed"``: R_P_B = R(X, omega_x) R(Z, omega_z), Eq. 4 exactly as printed; Z is then the axis
+#: fixed in B (the outer axis). With the targets on B's Z axis the Z sweep barely moves them: the
+#: control points cover only a narrow azimuth strip (the paper's Table 2 simulation: 665 points).
+#: ``"physical"``: R_P_B = R(Z, omega_z) R(X, omega_x): the outer X axis is fixed in B and carries the
+#: inner Z axis with the camera (the table of Section 2.2 and Fig. 2); the Z sweep turns the targets
+#: around the optical axis and covers the whole field (Fig. 11; Table 2's set: 955 points).
+AXIS_ORDERS = ("printed", "physical")
+
 
 def rot_x(w_rad):
     """R(X, w) of Eq. 4; ``w_rad`` scalar or array (...,) -> (..., 3, 3)."""
@@ -35,9 +44,15 @@ def rot_z(w_rad):
     return np.stack([np.stack([c, s, z], -1), np.stack([-s, c, z], -1), np.stack([z, z, o], -1)], -2)
 
 
-def R_P_B(omega_x_deg, omega_z_deg):
-    """Eq. 4: R_{P_i}^B = R(X, omega_x) R(Z, omega_z). Arrays broadcast -> (..., 3, 3)."""
-    return rot_x(np.radians(omega_x_deg)) @ rot_z(np.radians(omega_z_deg))
+def R_P_B(omega_x_deg, omega_z_deg, axis_order: str = "printed"):
+    """Eq. 4: R_{P_i}^B = R(X, omega_x) R(Z, omega_z) (``axis_order="printed"``), or
+    R(Z, omega_z) R(X, omega_x) (``"physical"``, outer X carrying inner Z; see AXIS_ORDERS).
+    Arrays broadcast -> (..., 3, 3)."""
+    if axis_order == "printed":
+        return rot_x(np.radians(omega_x_deg)) @ rot_z(np.radians(omega_z_deg))
+    if axis_order == "physical":
+        return rot_z(np.radians(omega_z_deg)) @ rot_x(np.radians(omega_x_deg))
+    raise ValueError(f"axis_order must be one of {AXIS_ORDERS}, not {axis_order!r}")
 
 
 def R_C_P(alpha_deg, beta_deg, phi_deg):
@@ -46,7 +61,8 @@ def R_C_P(alpha_deg, beta_deg, phi_deg):
 
 
 def targets_in_camera(targets_B, camera_xyz, alpha_deg, beta_deg, phi_deg,
-                      omega_x_deg, omega_z_deg, offset_form: str = "correct"):
+                      omega_x_deg, omega_z_deg, offset_form: str = "correct",
+                      axis_order: str = "printed"):
     """Target positions in the camera frame for each pose (Eq. 3).
 
     targets_B: (K, 3) target positions in B; camera_xyz: (3,) camera optical centre;
@@ -60,7 +76,7 @@ def targets_in_camera(targets_B, camera_xyz, alpha_deg, beta_deg, phi_deg,
         raise ValueError(f"offset_form must be one of {OFFSET_FORMS}, not {offset_form!r}")
     targets_B = np.asarray(targets_B, float)
     cam = np.asarray(camera_xyz, float)
-    Rpb = R_P_B(np.atleast_1d(omega_x_deg), np.atleast_1d(omega_z_deg))      # (L,3,3)
+    Rpb = R_P_B(np.atleast_1d(omega_x_deg), np.atleast_1d(omega_z_deg), axis_order)   # (L,3,3)
     Rcp = R_C_P(alpha_deg, beta_deg, phi_deg)                                # (3,3)
     X_P = np.einsum("lij,kj->lki", Rpb, targets_B)                           # (L,K,3)
     if offset_form == "correct":

@@ -229,7 +229,8 @@ def extrinsics_to_dict(ex: Extrinsics) -> dict:
     """The RESULT.json ``extrinsics`` block of an Extrinsics."""
     return {"alpha_deg": float(ex.alpha_deg), "beta_deg": float(ex.beta_deg),
             "phi_deg": float(ex.phi_deg), "camera_xyz": [float(v) for v in ex.camera_xyz],
-            "targets": np.asarray(ex.targets, float).tolist(), "offset_form": ex.offset_form}
+            "targets": np.asarray(ex.targets, float).tolist(), "offset_form": ex.offset_form,
+            "axis_order": ex.axis_order}
 
 
 _extrinsics_dict = extrinsics_to_dict   # the name other areas used first
@@ -237,6 +238,35 @@ _extrinsics_dict = extrinsics_to_dict   # the name other areas used first
 
 def format_result_json(result) -> str:
     return json.dumps(result_to_dict(result), indent=2) + "\n"
+
+
+def check_model_shape(model: ScaramuzzaModel, path="RESULT.json") -> None:
+    """firmware/PROTOCOL.md's model-shape rule (Section 1) on a loaded model: the field angle
+    theta(rho) = atan2(rho, P(rho)) is finite and strictly increasing at 257 equally spaced rho
+    in [0, rho_corner] (rho_corner: the largest |(u', v')| of the image's four outer corners), so
+    that every pixel of the image has exactly one ray. InputError names the coefficient whose term
+    dominates P where the rule first fails."""
+    w, h = model.width, model.height
+    corners = np.array([(-0.5, -0.5), (w - 0.5, -0.5), (-0.5, h - 0.5), (w - 0.5, h - 0.5)])
+    up, vp = model.from_pixels(corners[:, 0], corners[:, 1])
+    rho = np.linspace(0.0, float(np.max(np.hypot(up, vp))), 257)
+    with np.errstate(all="ignore"):
+        P = model.P(rho)
+        theta = np.arctan2(rho, P)
+        bad = ~np.isfinite(P) | ~np.isfinite(theta)
+        bad[1:] |= ~(np.diff(theta) > 0)
+    if not bad.any():
+        return
+    r = float(rho[int(np.argmax(bad))])
+    names = _intrinsic_names(model.order)[4:]
+    with np.errstate(all="ignore"):
+        terms = np.abs(np.asarray(model.a) * r ** np.array([0] + list(range(2, model.order + 1)),
+                                                           float))
+    j = int(np.nanargmax(np.where(np.isfinite(terms), terms, np.inf)))
+    raise InputError(f"the field angle atan2(rho, P(rho)) must be finite and increasing over the "
+                     f"whole image (firmware/PROTOCOL.md model-shape rule); it fails at rho = "
+                     f"{r:.4g} px, where {names[j]} rho^{0 if j == 0 else j + 1} dominates P",
+                     path=path, field=f"intrinsics.{names[j]}", value=model.a[j])
 
 
 def parse_result_json(text: str, path="RESULT.json") -> tuple[ScaramuzzaModel, Extrinsics | None]:
@@ -254,6 +284,10 @@ def parse_result_json(text: str, path="RESULT.json") -> tuple[ScaramuzzaModel, E
     while f"a{order + 1}" in i:
         order += 1
     names = _intrinsic_names(order)
+    unknown = [k for k in i if k not in names and k not in ("width", "height")]
+    if unknown:   # e.g. a9 without a5..a8: refusing beats silently truncating the polynomial
+        raise InputError("unknown key; known keys: " + ", ".join(names + ["width", "height"]),
+                         path=path, field=f"intrinsics.{unknown[0]}", value=i[unknown[0]])
     vals = [_number(i.get(n), path, f"intrinsics.{n}") for n in names]
     w, h = i["width"], i["height"]
     for k, v in (("width", w), ("height", h)):
@@ -261,7 +295,11 @@ def parse_result_json(text: str, path="RESULT.json") -> tuple[ScaramuzzaModel, E
             raise InputError("must be a positive integer", path=path, field=f"intrinsics.{k}", value=v)
     if vals[2] == 0:
         raise InputError("must be non-zero", path=path, field="intrinsics.k", value=vals[2])
+    if vals[4] <= 0:
+        raise InputError("must be > 0 (P(0) = a0: the optical axis looks along +Z)", path=path,
+                         field="intrinsics.a0", value=vals[4])
     model = ScaramuzzaModel(vals[0], vals[1], vals[2], vals[3], tuple(vals[4:]), w, h)
+    check_model_shape(model, path)
     ex = None
     e = d.get("extrinsics")
     if isinstance(e, dict):
@@ -273,12 +311,15 @@ def parse_result_json(text: str, path="RESULT.json") -> tuple[ScaramuzzaModel, E
         if e.get("offset_form", "printed") not in ("printed", "correct"):
             raise InputError("must be 'printed' or 'correct'", path=path,
                              field="extrinsics.offset_form", value=e.get("offset_form"))
+        if e.get("axis_order", "printed") not in ("printed", "physical"):
+            raise InputError("must be 'printed' or 'physical'", path=path,
+                             field="extrinsics.axis_order", value=e.get("axis_order"))
         ex = Extrinsics(np.stack([_vector(t, 3, path, "extrinsics.targets") for t in e["targets"]]),
                         _vector(e["camera_xyz"], 3, path, "extrinsics.camera_xyz"),
                         _number(e["alpha_deg"], path, "extrinsics.alpha_deg"),
                         _number(e["beta_deg"], path, "extrinsics.beta_deg"),
                         _number(e["phi_deg"], path, "extrinsics.phi_deg"),
-                        e.get("offset_form", "printed"))
+                        e.get("offset_form", "printed"), e.get("axis_order", "printed"))
     return model, ex
 
 
@@ -388,7 +429,11 @@ def map_csv_through_model(model_path, csv_path, direction: str) -> str:
         (("u", "v"), ("x", "y", "z"))
     cols, _ = parse_numeric_csv(read_text(csv_path), str(csv_path), cols_in)
     data = np.stack([cols[c] for c in cols_in], -1)
-    out = model.project(data)[0] if direction == "project" else model.unproject(data)
+    with np.errstate(all="ignore"):   # far-off pixels overflow P: NaN rows, not numpy warnings
+        out = model.project(data)[0] if direction == "project" else model.unproject(data)
+        if direction == "unproject":
+            unit = np.isfinite(out).all(-1) & (np.abs(np.linalg.norm(out, axis=-1) - 1.0) < 1e-9)
+            out[~unit] = np.nan
     return format_numeric_csv(cols_out, out)
 
 
@@ -399,7 +444,7 @@ def load_model(path) -> ScaramuzzaModel | OCamModel:
 def read_text(path) -> str:
     """The text of a file; a missing or unreadable file is an InputError naming it."""
     try:
-        return Path(path).read_text(encoding="utf-8")
+        return Path(path).read_text(encoding="utf-8-sig")   # -sig: Excel's BOM is not data
     except FileNotFoundError:
         raise InputError("no such file", path=str(path)) from None
     except (OSError, UnicodeDecodeError) as exc:

@@ -30,11 +30,13 @@ class Extrinsics:
     beta_deg: float
     phi_deg: float
     offset_form: str = "printed"
+    axis_order: str = "printed"          # geometry.AXIS_ORDERS: order of the table rotations
 
     def points_in_camera(self, omega_x_deg, omega_z_deg):
         """(L, K, 3) target positions in C at each pose."""
         return targets_in_camera(self.targets, self.camera_xyz, self.alpha_deg, self.beta_deg,
-                                 self.phi_deg, omega_x_deg, omega_z_deg, self.offset_form)
+                                 self.phi_deg, omega_x_deg, omega_z_deg, self.offset_form,
+                                 self.axis_order)
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,10 @@ def add_arguments(parser):
                              "held-out poses")
     parser.add_argument("--offset-form", choices=("printed", "correct"), default="printed",
                         help="camera offset as Eq. 3 is printed (default) or R_C^P (R_P^B X - P_X_C)")
+    parser.add_argument("--axis-order", choices=("printed", "physical"), default="printed",
+                        help="table rotations: R(X)R(Z) as Eq. 4 is printed (default, the paper's "
+                             "simulation) or R(Z)R(X), outer X carrying the inner Z with the camera "
+                             "(docs/CONVENTIONS.md)")
     parser.add_argument("--fixed-z1", type=float, default=10.0, help="value of B_Z_D1 (default 10)")
     parser.add_argument("--robust", choices=("soft_l1", "huber", "cauchy", "arctan"),
                         help="robust loss; outliers are reported, dropped and the inliers re-solved")
@@ -63,6 +67,7 @@ def run(args) -> int:
     guess = read_guess_json(args.guess) if args.guess else CalibrationGuess()
     obs = read_obs_csv(args.obs, n_targets=len(guess.targets))
     opt = CalibrationOptions(order=order, select_order=select, offset_form=args.offset_form,
+                             axis_order=args.axis_order,
                              fixed_z1=args.fixed_z1, robust_loss=args.robust,
                              robust_scale_px=args.robust_scale_px, outlier_sigma=args.outlier_sigma,
                              max_nfev=args.max_evals, method=args.solver)

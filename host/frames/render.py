@@ -157,7 +157,7 @@ def defect_pixels(camera, settings: RenderSettings):
 def camera_rotation(extrinsics: Extrinsics, omega_x_deg: float, omega_z_deg: float) -> np.ndarray:
     """R_C_B at a pose: maps directions in B (room) into the camera frame."""
     return R_C_P(extrinsics.alpha_deg, extrinsics.beta_deg, extrinsics.phi_deg) @ \
-        R_P_B(omega_x_deg, omega_z_deg)
+        R_P_B(omega_x_deg, omega_z_deg, extrinsics.axis_order)
 
 
 def _disc_normals_C(extrinsics, R_C_B, X_C, settings):
