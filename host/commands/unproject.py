@@ -5,7 +5,10 @@ DESCRIPTION = (
     "Print CSV x,y,z unit vectors for each pixel of PIXELS.csv (header u,v; u = column, v = row). "
     "For a RESULT.json the rays are in our camera frame (looking along +Z); for an OCamCalib "
     "calib_results.txt in OCamCalib's frame (x rows, y columns, looking along -z), exactly as its "
-    "cam2world.")
+    "cam2world. A pixel with no finite unit ray (far outside the model's range, e.g. u = 1e308) "
+    "prints nan,nan,nan, as `irhs project` prints nan,nan for a ray with no image. A RESULT.json "
+    "model is refused (exit 2) when a key is unknown, a0 <= 0, or its field angle is not finite "
+    "and increasing over the image (firmware/PROTOCOL.md model-shape rule).")
 
 
 def add_arguments(parser):
