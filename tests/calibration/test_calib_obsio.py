@@ -68,8 +68,9 @@ def test_result_json_has_the_issue_keys_and_round_trips():
     doc = json.loads(format_result_json(res))
     assert set(doc["intrinsics"]) == {"u0", "v0", "k", "s", "a0", "a2", "a3", "a4", "width", "height"}
     assert set(doc["extrinsics"]) == {"alpha_deg", "beta_deg", "phi_deg", "camera_xyz", "targets",
-                                      "offset_form"}
+                                      "offset_form", "axis_order"}   # axis_order: our extension
     assert len(doc["extrinsics"]["targets"]) == 3 and doc["extrinsics"]["offset_form"] == "printed"
+    assert doc["extrinsics"]["axis_order"] == "printed"
     assert {"u0", "a4", "alpha_deg", "camera_xyz", "targets"} <= set(doc["std"])
     assert doc["converged"] is True and doc["n_points"] == 665 and doc["iterations"] > 0
     assert doc["mre_px"] == pytest.approx(res.mre_px) and len(doc["cost_history"]) > 2
