@@ -8,7 +8,8 @@ DESCRIPTION = (
     "of the top-left pixel. With --model RESULT.json --pose OMEGA_X_DEG OMEGA_Z_DEG the targets are "
     "predicted from that (rough) model and matched by prediction; without, they are assigned only "
     "with --radial-order. "
-    "An unreadable or wrongly sized frame gets an error line on stderr; the others are still "
+    "An unreadable or wrongly sized frame (or an 8-bit PNG) gets an error line on stderr; the "
+    "others are still "
     "processed and the exit code is then 1.")
 
 
@@ -31,6 +32,8 @@ def add_arguments(parser):
 
 def _prediction(args):
     """(predicted (K, 2), DetectionConfig) from --model/--pose, or (None, default config)."""
+    import math
+
     from host.detection import DetectionConfig, ImageGeometry, predict_targets
     from host.errors import InputError
     from host.frames.io import read_model_with_geometry
@@ -41,6 +44,9 @@ def _prediction(args):
         return None, DetectionConfig()
     if args.pose is None:
         raise InputError("--model needs --pose OMEGA_X_DEG OMEGA_Z_DEG", field="--pose")
+    for name, val in zip(("OMEGA_X_DEG", "OMEGA_Z_DEG"), args.pose):
+        if not math.isfinite(val):
+            raise InputError("must be a finite angle in degrees", field=f"--pose {name}", value=val)
     model, extrinsics = read_model_with_geometry(args.model, "predict the targets")
     predicted = predict_targets(model, extrinsics, args.pose[0], args.pose[1])
     return predicted, DetectionConfig(geometry=ImageGeometry.from_model(model, uncertainty_px=3.0))

@@ -78,6 +78,9 @@ def read_frame(path, shape=(SENSOR_HEIGHT, SENSOR_WIDTH), adc_bits: int = 14) ->
         if arr.ndim != 2:
             raise InputError("PNG must be single-channel grey", path=str(p), field="channels",
                              value=arr.shape[2] if arr.ndim == 3 else arr.ndim)
+        if arr.dtype != np.uint16:   # 8-bit values would pass as (very dark) 14-bit counts
+            raise InputError("PNG must be 16-bit grey (raw 14-bit counts)", path=str(p),
+                             field="bit_depth", value=8 * arr.dtype.itemsize)
     elif suffix == ".npy":
         import io
 
