@@ -13,6 +13,11 @@ Prints
   windowed sweep.
 
     .venv/bin/python bench/bench_station.py
+    .venv/bin/python bench/bench_station.py --coverage runs/demo   # coverage of finished runs
+
+``--coverage RUNS_DIR``: per calibrate run below RUNS_DIR (e.g. after ``make demo``): fit and
+held-out points, the fit points near the blind centre's edge (field angle from the simulator's
+TRUE model, for sim units with a truth file) and the detector's rejections by reason.
 """
 from __future__ import annotations
 
@@ -125,5 +130,48 @@ def main() -> int:
     return 0
 
 
+def coverage(runs_dir: str) -> int:
+    """Points per unit and coverage near the blind edge (30 deg) of the runs below ``runs_dir``."""
+    import collections
+    import json
+
+    import numpy as np
+    import yaml
+
+    from host.calibration.estimator import points_in_camera
+    from host.calibration.geometry import field_angle_deg
+    from host.calibration.obsio import parse_result_json, read_obs_csv
+    from host.station.record import load_record
+
+    bands = [(30.0, 34.0), (34.0, 36.0), (36.0, 38.0), (38.0, 40.0)]
+    for rd in sorted(p for p in Path(runs_dir).iterdir() if (p / "record.json").exists()):
+        rec = load_record(rd)
+        if rec.sequence != "calibrate" or not (rd / "observations.csv").exists():
+            continue
+        obs = read_obs_csv(rd / "observations.csv")
+        n_hold = max(0, len((rd / "holdout.csv").read_text().splitlines()) - 1) \
+            if (rd / "holdout.csv").exists() else 0
+        snap = yaml.safe_load((rd / "config.yaml").read_text()) or {}
+        truth = next((d.get("truth_path") for d in (snap.get("simulator") or {}).get("devices", [])
+                      if d.get("serial") == rec.dut_id), None)
+        src = Path(truth) if truth and Path(truth).exists() else rd / "result.json"
+        cam, ex = parse_result_json(src.read_text(), str(src))
+        th = field_angle_deg(points_in_camera(ex, obs))
+        rejected = [r for line in (rd / "detections.jsonl").read_text().splitlines()
+                    for r in json.loads(line).get("rejected", [])]
+        rej = collections.Counter(r.get("reason") for r in rejected)
+        blind = [(r["u"], r["v"]) for r in rejected if r.get("reason") == "truncated_blind"]
+        th_b = field_angle_deg(cam.unproject(np.array(blind, float))) if blind else np.array([])
+        counts = ", ".join(f"{a:g}-{b:g} deg {int(((th >= a) & (th < b)).sum())}" for a, b in bands)
+        print(f"{rec.dut_id}: {rec.outcome.value if rec.outcome else None}, fit points {len(obs.uv)}, "
+              f"held-out {n_hold}, fit MRE {rec.summary.get('mre_px', float('nan')):.4f} px; "
+              f"field angle min {th.min():.2f} deg ({'truth' if src.name != 'result.json' else 'fit'}); "
+              f"near the blind edge: {counts}; rejected: {dict(sorted(rej.items()))}"
+              + (f" (truncated_blind at {th_b.min():.1f}-{th_b.max():.1f} deg)" if len(th_b) else ""))
+    return 0
+
+
 if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "--coverage":
+        sys.exit(coverage(sys.argv[2]))
     sys.exit(main())

@@ -43,12 +43,20 @@ def observations_from_rows(rows) -> Observations:
 
 
 # ------------------------------------------------------------------------------------- capture
-def detection_config(cfg, *, gate_px: float | None = None):
-    from host.detection.config import DetectionConfig
+def detection_config(cfg, *, gate_px: float | None = None, model: RoughModel | None = None):
+    """The detector's settings. With a FITTED rough ``model`` (source ``fit@n``; not the guess
+    nor a preliminary fit) the blind-centre and lens-edge circles come from it, known to
+    ``detection.prediction_error_px``: a spot is rejected as truncated only within spot radius +
+    that of an edge (the lens design's default geometry assumes +-8 px: it rejects spots up to
+    11 px from the nominal blind circle)."""
+    from host.detection.config import DetectionConfig, ImageGeometry
 
     dc = DetectionConfig()
     if gate_px is not None:
         dc = dc.replace(gate_px=gate_px)
+    if model is not None and model.source.startswith("fit@"):
+        dc = dc.replace(geometry=ImageGeometry.from_model(
+            model.camera, uncertainty_px=cfg.detection.prediction_error_px))
     return dc
 
 
@@ -84,11 +92,13 @@ def capture(ctx, windows=None):
     return frame
 
 
-def detect_frame(frame, cfg, predicted=None, gate_px: float | None = None):
-    """Run the configured detector on a captured Frame (full frame or windows)."""
+def detect_frame(frame, cfg, predicted=None, gate_px: float | None = None,
+                 model: RoughModel | None = None):
+    """Run the configured detector on a captured Frame (full frame or windows); ``model``: the
+    rough model that predicted the spots (its edge circles, see :func:`detection_config`)."""
     from host.detection.detect import detect, detect_windows
 
-    dc = detection_config(cfg, gate_px=gate_px)
+    dc = detection_config(cfg, gate_px=gate_px, model=model)
     method = cfg.detection.method
     if frame.pixels is not None:
         return detect(np.asarray(frame.pixels), method, predicted=predicted, config=dc)

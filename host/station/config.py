@@ -169,10 +169,34 @@ class ThermalSection(_Model):
         return self
 
 
+def spot_box_px() -> int:
+    """Side of the detector's spot box (centroid window + background ring, 11 px by default): a
+    spot whose box leaves the read-out window is rejected as truncated."""
+    from host.detection.config import DetectionConfig
+
+    d = DetectionConfig()
+    return 2 * (d.window_radius_px + d.ring_width_px) + 1
+
+
 class DetectionSection(_Model):
     method: Literal["paper", "default"] = "default"
     window_px: int = Field(24, ge=8, le=128)      # side of the read-out window around a predicted spot
     min_targets_full_frame: int = Field(1, ge=0)
+    #: how far a FITTED rough model's predictions may be off (px): the spots it predicts (the
+    #: windows are centred on them) and the blind-centre / lens-edge circles it gives the detector
+    #: (``ImageGeometry.from_model(..., uncertainty_px=this)``; before the first fit the lens
+    #: design's +-8 px). ``window_px`` must be >= the spot box (11 px) + 2x this.
+    prediction_error_px: float = Field(2.0, gt=0, le=30)
+
+    @model_validator(mode="after")
+    def _window_holds_spot(self):
+        need = spot_box_px() + 2.0 * self.prediction_error_px
+        if self.window_px < need:
+            raise ValueError(f"window_px ({self.window_px}) must be >= the spot box "
+                             f"({spot_box_px()} px) + 2 x prediction_error_px "
+                             f"({self.prediction_error_px:g}) = {need:g}: a spot predicted that far "
+                             f"off would be cut by the window edge")
+        return self
 
 
 class EstimatorSection(_Model):
@@ -387,10 +411,39 @@ def _validate_driver_settings(cfg: StationConfig, path: Path, data):
                               value=dev.driver, line=line_of(data, loc + ("driver",))) from None
         model = getattr(cls, "Settings", None) or getattr(cls, "settings_model", None)
         if isinstance(model, type) and issubclass(model, BaseModel):
+            settings = dev.settings
+            if dev.sim_device is not None and cfg.simulator is not None:
+                settings = _sim_placeholder_settings(cfg, dev, model, path, data, loc)
             try:
-                model.model_validate(dev.settings)
+                model.model_validate(settings)
             except ValidationError as exc:
                 _raise_validation(exc, path, data, loc + ("settings",))
+
+
+def _sim_placeholder_settings(cfg: StationConfig, dev: DeviceSection, model, path: Path, data,
+                              loc: tuple) -> dict:
+    """What is validated against the driver's settings model for a simulated device: the
+    configured settings, completed with what ``host.station.hardware.device_settings`` fills in at
+    start-up (the address, an RD60xx ``units`` list from the simulated device) from a placeholder
+    endpoint. The configured driver must be the one the simulated device's kind speaks."""
+    from host.station.hardware import device_settings, sim_device_options
+
+    kind = next(d.kind for d in cfg.simulator.devices if d.name == dev.sim_device)
+    opts = sim_device_options(cfg, dev) or {}
+    ep = {"kind": kind, "host": "127.0.0.1", "port": 0, "url": "socket://127.0.0.1:0",
+          "framer": opts.get("framer", "rtu")}
+    from drivers.sim.launcher import driver_settings_for
+
+    try:
+        driver = driver_settings_for(ep, opts)[1]
+    except KeyError:
+        driver = None              # a kind without a table entry (sensors): address only
+    if driver is not None and driver != dev.driver:
+        raise ConfigError(f"simulated device {dev.sim_device!r} ({kind}) needs driver {driver!r}",
+                          path=str(path), field=_key_path(loc + ("driver",)), value=dev.driver,
+                          line=line_of(data, loc + ("driver",)))
+    # what the file says must be valid as written; what it leaves out may come from the simulator
+    return {**device_settings(dev, model, ep, opts), **dev.settings}
 
 
 def _validate_simulator(cfg: StationConfig, path: Path, data) -> StationConfig:

@@ -211,8 +211,20 @@ class Engine:
             rec.attempts = attempts
             rec.error, rec.message = None, ""
             trips0 = len(self.safety.trips) if self.safety is not None else 0
-            outcome, exc = self._attempt(step, ctx, opts.timeout_s if not step.always
-                                         else max(opts.timeout_s, self.teardown_timeout_s))
+            if step.always:
+                # an always step (heaters off) drives the safe state: a Ctrl-C arriving in it
+                # (e.g. the second one of a double Ctrl-C) is logged and ends the run ABORTED
+                # after the step, never cuts it short
+                with deferred_interrupts(self.emit) as d:
+                    outcome, exc = self._attempt(step, ctx, max(opts.timeout_s,
+                                                                self.teardown_timeout_s))
+                if d.received:
+                    self._aborted = self._ended = True
+                    if self.record.failure is None:
+                        self.record.failure = FailureReason(
+                            step=step.name, message="operator abort (Ctrl-C) during " + step.name)
+            else:
+                outcome, exc = self._attempt(step, ctx, opts.timeout_s)
             retryable = isinstance(exc, (CommsError, StepTimeout)) and not isinstance(exc, HardwareFault)
             if self.safety is not None and len(self.safety.trips) > trips0:
                 # the watchdog forced the safe state during this attempt: whatever the call

@@ -1,0 +1,66 @@
+"""The station's hardware bundle on a simulated station built from an RD60xx-based config: the
+drivers get their addresses (and the RD60xx supply its ``units`` list, from the simulated device's
+own unit-id map) from the simulators' endpoints, every driver is named after its configured
+device, and heater commands reach the simulated supplies over Modbus RTU frames."""
+import pytest
+import yaml
+
+from drivers.errors import DriverError
+from drivers.sim.launcher import start_simulators
+from host.errors import ConfigError
+from host.station.config import parse_config
+from host.station.hardware import build_hardware
+from tests.station.simcfg import small_config_data
+
+pytestmark = pytest.mark.timeout(60)
+#: simulated unit id -> channel; not the default {1: 1, 2: 2, 3: 3}, so a filled-in list shows
+UNITS = {5: 1, 6: 2, 7: 3}
+
+
+def _rd60xx_config(tmp_path, heater_driver="rd60xx"):
+    data = small_config_data(tmp_path)
+    data["simulator"]["devices"] = [
+        {"kind": "table_modbus_tcp", "name": "table_tcp"},
+        {"kind": "supply_rd60xx", "name": "supply_rd", "units": UNITS},
+        {"kind": "sensor_slcan", "name": "unit1", "serial": "IRHS-T-0001", "seed": 1,
+         "truth_path": str(tmp_path / "truth" / "IRHS-T-0001.json")}]
+    # no address and no units list in the file: both come from the simulated device
+    data["hardware"]["heaters"] = [{"name": "heaters_rd", "driver": heater_driver,
+                                    "sim_device": "supply_rd", "settings": {"timeout_s": 0.5}}]
+    for t in data["targets"]:
+        t["supply"] = "heaters_rd"
+    return parse_config(yaml.safe_dump(data, sort_keys=False), str(tmp_path / "rd.yaml"))
+
+
+def test_rd60xx_sim_station_fills_units_and_names_devices(tmp_path):
+    cfg = _rd60xx_config(tmp_path).config
+    with start_simulators(cfg.simulator) as sim:
+        hw = build_hardware(cfg, sim.endpoints)
+        sup = hw.supplies["heaters_rd"]
+        ep = sim.endpoints["supply_rd"]
+        assert sorted((u.channel, u.unit_id, u.port) for u in sup.settings.units) == \
+            sorted((ch, uid, ep["url"]) for uid, ch in UNITS.items())
+        assert (hw.table.name, sup.name, hw.sensor.name) == ("table", "heaters_rd", "sensor")
+        sup.open()
+        try:
+            sup.clear_trip(2)
+            sup.set_protection(2, 26.0, 3.0)
+            sup.set_output(2, 24.0, 2.5)
+            sup.output_on(2)
+            on = {str(ch): h["output_on"] for ch, h in sim.control.state()["heaters"].items()}
+            assert on == {"1": False, "2": True, "3": False}
+            assert sup.read(2).voltage_set_v == pytest.approx(24.0, abs=0.01)
+            sup.output_off(2)
+            assert not any(h["output_on"] for h in sim.control.state()["heaters"].values())
+            with pytest.raises(DriverError) as ei:
+                sup.read(4)                  # no such channel: the error names the device
+            assert ei.value.device == "heaters_rd" and str(ei.value).startswith("heaters_rd: ")
+        finally:
+            sup.close()
+
+
+def test_sim_device_of_another_protocol_is_a_config_error(tmp_path):
+    with pytest.raises(ConfigError) as ei:
+        _rd60xx_config(tmp_path, heater_driver="scpi")
+    msg = str(ei.value)
+    assert "hardware.heaters[0].driver" in msg and "'scpi'" in msg and "needs driver 'rd60xx'" in msg
