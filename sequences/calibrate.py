@@ -373,10 +373,7 @@ def step_calibrate(ctx):
     ctx.measure("fit.converged", 1.0 if res.converged else 0.0, units="bool", low=1.0,
                 description=res.message)
     ctx.measure("fit_mre_px", res.mre_px, ctx.cfg.limits.fit_mre_px)
-    if ctx.engine.store is not None:
-        ctx.state["coefficient_set_id"] = ctx.engine.store.add_coefficient_set(
-            ctx.record.run_id, ctx.record.dut_id, text,
-            sha256_file(ctx.run_dir.file("result.json")), float(res.mre_px))
+    # stored as an (uploadable) coefficient set only by step_parameter_limits, once every check passed
 
 
 def _write_residuals(ctx, obs, res):
@@ -385,36 +382,122 @@ def _write_residuals(ctx, obs, res):
     ctx.run_dir.append_csv("residuals.csv", ["pose", "target", "u", "v", "du_px", "dv_px"], rows)
 
 
-def step_parameter_limits(ctx):
-    res = ctx.state.get("result")
-    if res is None:
-        ctx.fail("no calibration result")
-    names = res.intrinsics.param_names
-    vals = dict(zip(names, res.intrinsics.params))
-    std = res.std
+def check_parameter_limits(ctx, model, std: dict | None = None) -> bool:
+    """Measure every ``limits.parameters`` entry on ``model`` (``param.<name>``); True if all
+    PASS. A limit the model has no parameter for FAILs (the config check at load refuses that
+    for the configured order; a stored result of another order can still meet it here)."""
+    from host.station.record import Outcome
+
+    names = model.param_names
+    vals = dict(zip(names, model.params))
+    std = std or {}
+    ok = True
     for name, lim in ctx.cfg.limits.parameters.items():
         if name not in vals:
             ctx.fail(f"limits.parameters names {name!r}, which the model does not have "
-                     f"({', '.join(names)})")
+                     f"({', '.join(names)})", f"param.{name}")
         sd = std.get(name)
-        ctx.measure(f"param.{name}", vals[name], lim,
-                    description=f"std {float(sd):.3g}" if sd is not None else "")
+        m = ctx.measure(f"param.{name}", vals[name], lim,
+                        description=f"std {float(sd):.3g}" if sd is not None else "")
+        ok = ok and m.outcome is Outcome.PASS
+    return ok
+
+
+def step_parameter_limits(ctx):
+    """The parameter limits; then, only if the fit converged, its MRE is within
+    ``limits.fit_mre_px`` and every parameter limit PASSed, the result is stored as this unit's
+    uploadable coefficient set (``irhs run --sequence upload --result`` also requires the run's
+    PASS)."""
+    from host.station.record import Outcome, evaluate_limit
+
+    res = ctx.state.get("result")
+    if res is None:
+        ctx.fail("no calibration result")
+    params_ok = check_parameter_limits(ctx, res.intrinsics, res.std)
+    fit_ok = (bool(res.converged) and evaluate_limit("fit_mre_px", res.mre_px,
+                                                     ctx.cfg.limits.fit_mre_px).outcome
+              is Outcome.PASS)
+    ctx.step.data["coefficient_set_stored"] = False
+    if not (params_ok and fit_ok):
+        return                 # the FAILed measurements end the run; nothing is stored
+    if ctx.engine.store is not None:
+        ctx.state["coefficient_set_id"] = ctx.engine.store.add_coefficient_set(
+            ctx.record.run_id, ctx.record.dut_id, ctx.state["result_json"],
+            sha256_file(ctx.run_dir.file("result.json")), float(res.mre_px))
+        ctx.step.data["coefficient_set_stored"] = True
 
 
 # --------------------------------------------------------------------------------- upload
 def step_upload(ctx):
+    """Upload with a host-side verification of the staged block BEFORE the commit: the block read
+    back from the unit's staging area is decoded and reprojects the held-out poses (with the
+    fit's extrinsics) on the host; above ``limits.verify_mre_px`` it is not committed (the unit
+    keeps its old block). The unit reprojects only with its ACTIVE block, so its own verification
+    (step verify) can only follow the commit."""
     from sequences.upload import upload_block, block_for_result
 
     res = ctx.state["result"]
     block = block_for_result(ctx, res)
-    upload_block(ctx, block, result_run_id=ctx.record.run_id)
+    holdout = observations_from_rows(captured_rows(ctx.run_dir, "holdout"))
+    upload_block(ctx, block, result_run_id=ctx.record.run_id,
+                 precommit=lambda staged: _verify_staged_block(ctx, staged, holdout,
+                                                               res.extrinsics))
+
+
+def _verify_staged_block(ctx, staged: bytes, obs, extrinsics) -> None:
+    """FAIL (before the commit) unless the decoded staged block reprojects the held-out
+    detections within ``limits.verify_mre_px`` (Eq. 21 MRE, as the unit's verification)."""
+    from host import paramblock
+    from host.calibration.estimator import predict_uv, rre_px
+    from host.station.record import Outcome
+
+    n = len(obs)
+    m_n = ctx.measure("upload.precommit_n_points", n, ctx.cfg.limits.verify_n_points)
+    if m_n.outcome is not Outcome.PASS or n == 0:
+        ctx.fail(f"only {n} held-out points to verify the staged block on: not committed",
+                 "upload.precommit_n_points")
+    model = paramblock.decode(staged).model
+    mre = rre_px(obs.uv, predict_uv(model, extrinsics, obs))
+    m = ctx.measure("upload.precommit_mre_px", mre if np.isfinite(mre) else float("inf"),
+                    ctx.cfg.limits.verify_mre_px,
+                    description="held-out poses, reprojected on the host with the staged block "
+                                "read back from the unit")
+    if m.outcome is not Outcome.PASS:
+        ctx.fail(f"the staged block reprojects the held-out poses with MRE {mre:.4g} px: not "
+                 f"committed, the unit keeps its previous block", "upload.precommit_mre_px")
 
 
 # --------------------------------------------------------------------------------- verify
 def step_verify(ctx):
+    """The unit's own verification with its now ACTIVE block. A FAIL here means the flight unit
+    holds a committed block that failed verification: the record says so
+    (``summary.active_block_failed_verification``, an error event) and the operator must not
+    ship the unit: re-run calibrate (a PASS overwrites the block) or quarantine it."""
+    from host.station.record import Outcome
     from sequences.eol import verify_on_unit
 
     res = ctx.state["result"]
     rows = captured_rows(ctx.run_dir, "holdout")
-    verify_on_unit(ctx, observations_from_rows(rows), res.extrinsics)
+    done = False
+    try:
+        verify_on_unit(ctx, observations_from_rows(rows), res.extrinsics)
+        done = True
+    finally:
+        failed = [m.name for m in ctx.step.measurements if m.outcome is Outcome.FAIL]
+        if not (failed or done):
+            failed = ["verification did not complete"]
+        if failed:
+            _active_block_failed(ctx, failed)
+    if failed:
+        ctx.fail(f"UNIT HOLDS A BLOCK THAT FAILED VERIFICATION ({', '.join(failed)}): the "
+                 f"committed block is active on {ctx.record.dut_id}; do not ship, re-run "
+                 f"calibrate", failed[0])
+
+
+def _active_block_failed(ctx, failed: list[str]) -> None:
+    ctx.record.summary["active_block_failed_verification"] = True
+    ctx.step.data["active_block_failed_verification"] = failed
+    ctx.emit("error", f"unit {ctx.record.dut_id}: its ACTIVE parameter block (committed by this "
+             f"run) FAILED verification ({', '.join(failed)}); do not ship the unit: re-run "
+             f"calibrate, or quarantine it")
 

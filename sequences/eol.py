@@ -46,10 +46,21 @@ def step_read_block(ctx):
         ctx.fail("the unit has no valid parameter block (uncalibrated): run calibrate first",
                  "unit_calibrated")
     data = bytes(ctx.hw.sensor.read_active_block())
-    blk = paramblock.decode(data)
-    paramblock.check(blk, ctx.record.dut_id, blk.model.width, blk.model.height)
+    try:
+        blk = paramblock.decode(data)
+        # the sensor's image size (the config), not the block's own: a block made for another
+        # image format must not pass EOL
+        paramblock.check(blk, ctx.record.dut_id, ctx.cfg.guess.width, ctx.cfg.guess.height)
+    except paramblock.ParamBlockError as exc:
+        ctx.measure("unit_block_valid", 0.0, units="bool", low=1.0, description=str(exc))
+        ctx.fail(f"the unit's active block is refused: {exc}", "unit_block_valid")
+    ctx.measure("unit_block_valid", 1.0, units="bool", low=1.0)
     ctx.state["unit_model"] = blk.model
+    from sequences.upload import full_run_id
+
     ctx.step.data.update(block_crc32=blk.crc32, calibrated_by_run=blk.meta.run_id,
+                         calibrated_by_run_full=full_run_id(ctx.engine.store, ctx.record.dut_id,
+                                                            blk.meta.run_id),
                          calibration_mre_px=blk.meta.mre_px)
 
 

@@ -1,5 +1,7 @@
 """The ``upload`` sequence: write a stored calibration result to a unit, refusing a result made
-for another serial; and the upload procedure the calibrate sequence uses too.
+for another serial, from a run that did not PASS, whose stored text does not match its recorded
+sha256 or that is outside the config's parameter limits; and the upload procedure the calibrate
+sequence uses too.
 
 Upload procedure: programming session -> unlock (SecurityAccess) -> write the staged block ->
 read it back and compare byte for byte -> commit -> read the active block back and compare ->
@@ -9,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import time
+from typing import Callable
 
 
 
@@ -21,6 +24,33 @@ from sequences import common
 NAME = "upload"
 
 
+#: size of the block's ``run_id`` field (char[32], firmware/PROTOCOL.md)
+BLOCK_RUN_ID_CHARS = 32
+_STAMP_CHARS = 16            # new_run_id's UTC stamp, ``20261212T081743Z``
+
+
+def block_run_id(run_id: str) -> str:
+    """The run id as the unit's block stores it: the run id itself when it fits the 32-character
+    field, else its first 16 characters (the UTC stamp of ``new_run_id``) + ``#`` + the first 15
+    hex digits of its sha256. Never a silent cut (a cut run id loses its random suffix and, with
+    a long serial, part of the serial); :func:`full_run_id` maps it back via the station
+    database. Deterministic: the same run id always gives the same block run id."""
+    if len(run_id) <= BLOCK_RUN_ID_CHARS and run_id.isascii() and run_id.isprintable():
+        return run_id
+    digest = hashlib.sha256(run_id.encode("utf-8")).hexdigest()
+    head = run_id[:_STAMP_CHARS].encode("ascii", "replace").decode("ascii")
+    return f"{head}#{digest[:BLOCK_RUN_ID_CHARS - _STAMP_CHARS - 1]}"
+
+
+def full_run_id(store, serial: str, stored: str) -> str | None:
+    """The station run (of unit ``serial``) whose :func:`block_run_id` is ``stored`` (read from a
+    unit's block), or None if the database has no such run."""
+    if store is None or not stored:
+        return None
+    hits = [r["run_id"] for r in store.runs_of(serial) if block_run_id(r["run_id"]) == stored]
+    return hits[0] if len(hits) == 1 else None
+
+
 def block_for_result(ctx, res_or_model, mre_px: float | None = None) -> bytes:
     """Encode the parameter block for this unit from a CalibrationResult (or a model + MRE)."""
     from host import __version__
@@ -28,9 +58,16 @@ def block_for_result(ctx, res_or_model, mre_px: float | None = None) -> bytes:
 
     model = getattr(res_or_model, "intrinsics", res_or_model)
     mre = float(getattr(res_or_model, "mre_px", mre_px if mre_px is not None else 0.0))
+    rid = block_run_id(ctx.record.run_id)
+    if rid != ctx.record.run_id:
+        ctx.emit("info", f"run id {ctx.record.run_id!r} is longer than the block's "
+                 f"{BLOCK_RUN_ID_CHARS}-character field: the block carries {rid!r} (stamp + "
+                 f"sha256 of the run id)")
+    if ctx.step is not None:
+        ctx.step.data["block_run_id"] = rid
     meta = paramblock.CalibrationMeta(calib_time_unix_s=int(time.time()),
-                                      station_id=ctx.record.station_id[:16],
-                                      run_id=ctx.record.run_id[:32], mre_px=mre,
+                                      station_id=ctx.record.station_id,   # <= 16 (config)
+                                      run_id=rid, mre_px=mre,
                                       station_sw_version=__version__[:16])
     return paramblock.encode(ctx.record.dut_id, model, meta)
 
@@ -55,8 +92,11 @@ def _is_reset(exc) -> bool:
     return isinstance(exc, HardwareFault) and getattr(exc, "fault", None) == "sensor_reset"
 
 
-def upload_block(ctx, block: bytes, *, result_run_id: str | None) -> UploadInfo:
-    """Upload with read-back and commit. A unit reset during any step is survived: the unit's
+def upload_block(ctx, block: bytes, *, result_run_id: str | None,
+                 precommit: Callable[[bytes], None] | None = None) -> UploadInfo:
+    """Upload with read-back and commit. ``precommit(staged_bytes)``, if given, is called with the
+    block read back from the unit's staging area before the commit and refuses it by raising
+    (``ctx.fail``): nothing is committed. A unit reset during any step is survived: the unit's
     store is read (it keeps the old block or the new one, the record says which), the serial is
     checked again and the upload is repeated, up to ``steps.upload.retries`` times."""
     from host import paramblock
@@ -71,7 +111,7 @@ def upload_block(ctx, block: bytes, *, result_run_id: str | None) -> UploadInfo:
     tries = ctx.cfg.step("upload").retries + 1
     for attempt in range(1, tries + 1):
         try:
-            state = _upload_once(ctx, block)
+            state = _upload_once(ctx, block, precommit)
             break
         except BaseException as exc:
             kept = _active_is(ctx, block, old_crc)
@@ -103,7 +143,7 @@ def upload_block(ctx, block: bytes, *, result_run_id: str | None) -> UploadInfo:
     return up
 
 
-def _upload_once(ctx, block: bytes):
+def _upload_once(ctx, block: bytes, precommit=None):
     sensor = ctx.hw.sensor
     sensor.enter_session("programming")
     sensor.unlock()
@@ -115,6 +155,8 @@ def _upload_once(ctx, block: bytes):
     if not equal:
         ctx.fail("the staged block read back differs from the block written: not committed",
                  "upload.readback_equal")
+    if precommit is not None:
+        precommit(readback)
     state = sensor.commit_staged_block()
     active = bytes(sensor.read_active_block())
     ctx.measure("upload.active_equal", 1.0 if active == block else 0.0, units="bool", low=1.0,
@@ -136,8 +178,14 @@ def steps() -> list[Step]:
 
 
 def step_load_result(ctx):
-    """The result of the run named by ``--result RUN_ID``; refused if made for another serial."""
+    """The result of the run named by ``--result RUN_ID``. Refused (FAIL, nothing written to the
+    unit) unless: it was made for this serial; the source run ended PASS (a calibrate run PASSes
+    only if the fit converged, the fit MRE, every parameter limit and the unit's verification
+    passed); the stored result's sha256 is the one recorded when it was stored; and its
+    parameters are within this config's ``limits.parameters``. There is no override: a result
+    from a run that did not PASS is re-made by a new calibrate run."""
     from host.calibration.obsio import parse_result_json
+    from sequences.calibrate import check_parameter_limits
 
     run_id = ctx.state.get("result_run_id")
     store = ctx.engine.store
@@ -154,7 +202,23 @@ def step_load_result(ctx):
         ctx.fail(f"refused: result {run_id} was made for unit {row['serial']!r}, "
                  f"not {ctx.record.dut_id!r}", "result_serial_match")
     ctx.measure("result_serial_match", 1.0, units="bool", low=1.0)
+    src = store.run(run_id)
+    outcome = src["outcome"] if src is not None else None
+    ctx.measure("result_run_passed", 1.0 if outcome == "PASS" else 0.0, units="bool", low=1.0,
+                description=f"source run outcome {outcome or 'none (unfinished)'}")
+    if outcome != "PASS":
+        ctx.fail(f"refused: source run {run_id} ended {outcome or 'unfinished'}, not PASS: its "
+                 f"coefficients were not verified", "result_run_passed")
+    got = hashlib.sha256(row["result_json"].encode("utf-8")).hexdigest()
+    ctx.measure("result_sha256_match", 1.0 if got == row["result_sha256"] else 0.0, units="bool",
+                low=1.0, description=f"stored {row['result_sha256']}, computed {got}")
+    if got != row["result_sha256"]:
+        ctx.fail(f"refused: the stored result of run {run_id} does not match its recorded "
+                 f"sha256 (database altered or damaged)", "result_sha256_match")
     model, _ = parse_result_json(row["result_json"], f"run {run_id} result.json")
+    if not check_parameter_limits(ctx, model):
+        ctx.fail(f"refused: result {run_id} is outside this config's limits.parameters",
+                 "param")
     ctx.state["upload_model"] = model
     ctx.state["upload_mre"] = float(row["mre_px"] or 0.0)
     ctx.state["coefficient_set_id"] = row["id"]
