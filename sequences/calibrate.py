@@ -242,7 +242,8 @@ def step_sweep(ctx):
         elif j < len(todo):
             table.move_to(todo[j].omega_x_deg, todo[j].omega_z_deg)
         res = detect_frame(frame, cfg, predicted=pred if pred is not None else
-                           _guess_pred(sw, pose), gate_px=30.0 if pred is None else None)
+                           _guess_pred(sw, pose), gate_px=30.0 if pred is None else None,
+                           model=sw.model)
         if wins and sw.missed(pose, pred, res):
             retry.append(pose)                  # re-read as a full frame at the end
         else:
@@ -268,11 +269,12 @@ def step_sweep(ctx):
         res = None
         if wins:
             frame = capture(ctx, wins)
-            res = detect_frame(frame, cfg, predicted=pred)
+            res = detect_frame(frame, cfg, predicted=pred, model=sw.model)
             mode = "windows"
         if res is None or sw.missed(pose, pred, res):
             frame = capture(ctx, None)
-            res = detect_frame(frame, cfg, predicted=_guess_pred(sw, pose), gate_px=20.0)
+            res = detect_frame(frame, cfg, predicted=_guess_pred(sw, pose), gate_px=20.0,
+                               model=sw.model)
             mode = "full"
         sw.commit(pose, status, frame, res, mode)
         ctx.progress("poses", len(sw.captured) + len(sw.skipped), total, "retry")
@@ -303,13 +305,13 @@ def _survey_capture(ctx, sw, pose, allow_full=True):
                                    SURVEY_WINDOW_PX, sw.W, sw.H)
     if wins:
         frame = capture(ctx, wins)
-        res = detect_frame(frame, ctx.cfg, predicted=pred, gate_px=30.0)
+        res = detect_frame(frame, ctx.cfg, predicted=pred, gate_px=30.0, model=sw.model)
         if not sw.missed(pose, pred, res, gate_px=0.5 * SURVEY_WINDOW_PX):
             return frame, res, "windows"
     if not allow_full:
         return None
     frame = capture(ctx, None)
-    return frame, detect_frame(frame, ctx.cfg, predicted=pred, gate_px=30.0), "full"
+    return frame, detect_frame(frame, ctx.cfg, predicted=pred, gate_px=30.0, model=sw.model), "full"
 
 
 def _guess_pred(sw, pose):
@@ -331,7 +333,7 @@ def _reference_visit(ctx, sw, ref_pose, move=False):
     pred = np.full((len(ctx.cfg.targets), 2), np.nan)
     for k, uv in ref.items():
         pred[k - 1] = uv
-    res = detect_frame(capture(ctx, wins), ctx.cfg, predicted=pred)
+    res = detect_frame(capture(ctx, wins), ctx.cfg, predicted=pred, model=sw.model)
     got = res.matched()
     rows = []
     worst = 0.0

@@ -179,6 +179,33 @@ def test_second_ctrl_c_during_teardown_does_not_skip_safe_state(rig):
     assert any("received while driving the safe state" in e["message"] for e in events)
 
 
+@pytest.mark.parametrize("earlier_abort", [True, False], ids=["second_ctrl_c", "ctrl_c_at_end"])
+def test_ctrl_c_during_an_always_step_does_not_cut_it_short(rig, earlier_abort):
+    """The heaters-off step runs to its end when Ctrl-C comes in it (the second Ctrl-C of a
+    double Ctrl-C, or the first one during a normal end): the step PASSes, the run is ABORTED."""
+    eng = rig.make()
+    done = []
+
+    def wait(ctx):
+        if earlier_abort:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1)
+
+    def off(ctx):
+        os.kill(os.getpid(), signal.SIGINT)      # (again) the operator hits Ctrl-C
+        time.sleep(0.1)
+        problems = ctx.safety.safe_state("heaters off")
+        done.append(problems)
+
+    out = eng.run([Step("heat", heat), Step("wait", wait), Step("heaters_off", off, always=True)])
+    assert out is Outcome.ABORTED and done == [[]]
+    assert eng.record.step("heaters_off").outcome is Outcome.PASS
+    assert eng.record.step("wait").outcome is (Outcome.ABORTED if earlier_abort else Outcome.PASS)
+    assert eng.record.failure.step == ("wait" if earlier_abort else "heaters_off")
+    assert_safe(rig)
+    assert load_record(eng.run_dir.path).outcome is Outcome.ABORTED
+
+
 def test_teardown_timeout(rig):
     eng = rig.make(teardown_s=0.2)
     t0 = time.monotonic()
