@@ -29,7 +29,7 @@ import numpy as np
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from host.errors import ConfigError
+from host.errors import ConfigError, InputError
 from host.station.yamlload import line_of, load_yaml, plain
 
 
@@ -306,6 +306,15 @@ class SafetySection(_Model):
     move_timeout_s: float = Field(120.0, gt=0)
 
 
+class ReportsSection(_Model):
+    """Options of the reports written at the end of a batch (``reports`` package)."""
+
+    #: control limits of the batch report's control charts, per quantity (docs/REPORTS.md:
+    #: ``u0: {centre: 192.0, lcl: 186.0, ucl: 198.0}``); a quantity not listed: batch mean
+    #: +/- 3 sigma. Validated by ``reports.batch.parse_control_limits`` on load.
+    control_limits: dict[str, dict[str, float]] = Field(default_factory=dict)
+
+
 class StationConfig(_Model):
     station: StationSection
     simulator: Any = None          # drivers.sim.config.SimConfig (validated in parse_config)
@@ -319,6 +328,7 @@ class StationConfig(_Model):
     limits: LimitsSection = LimitsSection()
     steps: dict[str, StepOptions] = Field(default_factory=dict)
     safety: SafetySection = SafetySection()
+    reports: ReportsSection = ReportsSection()
 
     @field_validator("targets")
     @classmethod
@@ -489,6 +499,25 @@ def limit_consistency_problems(cfg: StationConfig) -> list[tuple[str, float, str
     return out
 
 
+def _check_control_limits(cfg: StationConfig, path: Path, data):
+    """``reports.control_limits`` as the batch report reads them (known quantities, keys)."""
+    if not cfg.reports.control_limits:
+        return
+    try:
+        from reports.batch import parse_control_limits
+    except ImportError:
+        return                     # no reports package in this build: nothing renders them
+    try:
+        parse_control_limits({k: dict(v) for k, v in cfg.reports.control_limits.items()},
+                             str(path))
+    except InputError as exc:
+        loc = ("reports", "control_limits") + (tuple(exc.field.split(".")) if exc.field else ())
+        where = str(InputError("", path=exc.path, field=exc.field, value=exc.value))
+        msg = str(exc)[len(where):] if str(exc).startswith(where) else str(exc)
+        raise ConfigError(msg, path=str(path), field=_key_path(loc), value=exc.value,
+                          line=line_of(data, loc)) from None
+
+
 def _check_limits(cfg: StationConfig, path: Path, data):
     for field, value, msg in limit_consistency_problems(cfg):
         loc = tuple(field.split("."))
@@ -506,6 +535,7 @@ def parse_config(text: str, path: str | Path = "<config>", *, check_drivers: boo
     except ValidationError as exc:
         _raise_validation(exc, path, data)
     _check_limits(cfg, path, data)
+    _check_control_limits(cfg, path, data)
     if cfg.simulator is not None:
         cfg = _validate_simulator(cfg, path, data)
     if check_drivers:

@@ -215,13 +215,26 @@ class Station:
                       where=rd.path)
 
     def _reports_of_batch(self, batch_id: str) -> None:
-        self._reports("render_after_batch", batch_id, self.db_path, self.runs_dir,
-                      [f for f in self.cfg.station.report_formats if f != "ocam"],
-                      where=self.runs_dir / "batches" / batch_id)
+        formats = [f for f in self.cfg.station.report_formats if f != "ocam"]
+        limits = {k: dict(v) for k, v in self.cfg.reports.control_limits.items()}
+        if not limits:
+            self._reports("render_after_batch", batch_id, self.db_path, self.runs_dir, formats,
+                          where=self.runs_dir / "batches" / batch_id)
+            return
 
-    def _reports(self, func: str, *args, where) -> None:
-        """Render reports (reports.generate); a problem is a warning: the run is stored and
-        ``irhs report`` can regenerate them."""
+        def render_with_limits(gen):
+            # reports.generate.render_after_batch takes no control limits: the same guard here
+            try:
+                return gen.render_batch(batch_id, self.db_path, self.runs_dir, formats,
+                                        control_limits=limits), None
+            except Exception as exc:  # noqa: BLE001 - a report problem never fails the batch
+                return {}, f"batch report of {batch_id} failed: {type(exc).__name__}: {exc}"
+        self._reports(render_with_limits, where=self.runs_dir / "batches" / batch_id)
+
+    def _reports(self, func, *args, where) -> None:
+        """Render reports (``func``: a reports.generate function name, or a callable given the
+        module); a problem is a warning: the run is stored and ``irhs report`` can regenerate
+        them."""
         if not self.cfg.station.report_formats:
             return
         try:
@@ -229,7 +242,7 @@ class Station:
         except ImportError as exc:
             self.events.emit("warning", f"reports not available: {exc}")
             return
-        written, problem = getattr(gen, func)(*args)
+        written, problem = func(gen) if callable(func) else getattr(gen, func)(*args)
         if problem:
             self.events.emit("warning", problem)
         else:
