@@ -39,7 +39,8 @@ class _Model(BaseModel):
 
 # --------------------------------------------------------------------------------------------------
 class StationSection(_Model):
-    station_id: str = Field(min_length=1)
+    #: printable ASCII, <= 16 characters: the unit's parameter block stores it (char[16])
+    station_id: str = Field(min_length=1, max_length=16, pattern=r"^[\x20-\x7e]+$")
     runs_dir: str = "runs"                       # one directory per unit run below this
     database: str = "runs/station.sqlite"        # SQLite results store
     #: written at the end of every run (into its run directory) and of every batch
@@ -158,7 +159,8 @@ class ThermalSection(_Model):
     max_intensity_change_rel: float = Field(0.01, gt=0, lt=1)
     min_power_w: float = Field(1.0, ge=0)         # a heater drawing less than this is not heating
     timeout_s: float = Field(1800.0, gt=0)
-    max_heater_on_time_s: float = Field(4 * 3600.0, gt=0)
+    #: hard upper bound 12 h: the on-time guard cannot be configured away
+    max_heater_on_time_s: float = Field(4 * 3600.0, gt=0, le=12 * 3600.0)
 
     @model_validator(mode="after")
     def _window(self):
@@ -284,11 +286,18 @@ class LimitsSection(_Model):
     target_drift_px: Limit = _lim("px", high=0.25, mh=0.15)
     n_points: Limit = _lim("count", low=200)
     verify_n_points: Limit = _lim("count", low=20)     # held-out points the unit reprojects
-    #: calibrated parameter ranges (units: px, or 1 for k, s and the polynomial coefficients)
+    #: calibrated parameter ranges, one per model parameter (``parse_config`` refuses a name the
+    #: model of ``estimator.order`` lacks and a parameter without a limit). Units: px for u0, v0,
+    #: a0; 1 for k, s; px^(1-i) for a_i (P(rho) is in px). The a_i bands (paper Table 2 simulation
+    #: values / Table 3 real unit): a2 -0.0027 / -0.0028 (an equidistant lens, rho = f theta,
+    #: gives -1/(3 a0) = -0.0025) -> [-0.0040, -0.0015]; a3 2.43e-6 / 1.65e-7 -> +-5e-6 (2x the
+    #: larger); a4 -1.98e-8 / -1.08e-9 -> +-4e-8 (2x the larger): at the image corner (rho ~ 240
+    #: px) a3, a4 at their bounds move P by 69 px and 133 px (Table 2's values: 34 px, 66 px).
     parameters: dict[str, Limit] = Field(default_factory=lambda: {
         "u0": _lim("px", 170, 214), "v0": _lim("px", 124, 164),
         "k": _lim("1", 0.95, 1.05), "s": _lim("1", -0.05, 0.05),
-        "a0": _lim("px", 120, 155)})
+        "a0": _lim("px", 120, 155), "a2": _lim("px^-1", -0.0040, -0.0015),
+        "a3": _lim("px^-2", -5e-6, 5e-6), "a4": _lim("px^-3", -4e-8, 4e-8)})
 
 
 class StepOptions(_Model):
@@ -300,8 +309,9 @@ class StepOptions(_Model):
 class SafetySection(_Model):
     watchdog_period_s: float = Field(0.5, gt=0)
     #: no heartbeat from the sequence for this long -> the watchdog forces heaters off
-    heartbeat_timeout_s: float = Field(120.0, gt=0)
-    teardown_timeout_s: float = Field(15.0, gt=0)
+    heartbeat_timeout_s: float = Field(120.0, gt=0, le=1800.0)     # at most 30 min
+    #: at most 120 s: a teardown (heaters off, axes stopped) that needs longer is a fault
+    teardown_timeout_s: float = Field(15.0, gt=0, le=120.0)
     home_timeout_s: float = Field(300.0, gt=0)
     move_timeout_s: float = Field(120.0, gt=0)
 
@@ -525,6 +535,96 @@ def _check_limits(cfg: StationConfig, path: Path, data):
                           line=line_of(data, loc))
 
 
+def sequence_step_names() -> dict[str, tuple[str, ...]]:
+    """The step names of every sequence (``host.station.runner.SEQUENCES``): the names
+    ``steps.<name>`` may use."""
+    import importlib
+
+    from host.station.runner import SEQUENCES
+
+    return {seq: tuple(s.name for s in importlib.import_module(mod).steps())
+            for seq, mod in SEQUENCES.items()}
+
+
+def model_parameter_names(order: int) -> tuple[str, ...]:
+    """The calibrated parameter names of the polynomial model of ``order`` (u0, v0, k, s, a0,
+    a2..aN), as ``ScaramuzzaModel.param_names``."""
+    from host.calibration.models import ScaramuzzaModel
+
+    return ScaramuzzaModel(0.0, 0.0, 1.0, 0.0, (1.0,) + (0.0,) * (order - 1)).param_names
+
+
+def _refuse(msg: str, path: Path, data, loc: tuple, value):
+    raise ConfigError(msg, path=str(path), field=_key_path(loc), value=value,
+                      line=line_of(data, loc))
+
+
+def _check_names(cfg: StationConfig, path: Path, data) -> None:
+    """``steps.<name>`` must name a step of some sequence; ``limits.parameters`` must name
+    exactly the parameters of the model of ``estimator.order`` (each one limited)."""
+    seqs = sequence_step_names()
+    known = sorted({n for names in seqs.values() for n in names})
+    for name in cfg.steps:
+        if name not in known:
+            _refuse(f"no step of that name in any sequence (steps: {', '.join(known)})", path,
+                    data, ("steps", name), name)
+    order = cfg.estimator.order
+    names = model_parameter_names(order)
+    for name in cfg.limits.parameters:
+        if name not in names:
+            _refuse(f"the order-{order} model (estimator.order) has no parameter {name!r} "
+                    f"(its parameters: {', '.join(names)})", path, data,
+                    ("limits", "parameters", name), name)
+    missing = [n for n in names if n not in cfg.limits.parameters]
+    if missing:
+        _refuse(f"no limit for {', '.join(missing)}: every parameter of the order-{order} model "
+                f"needs one ({', '.join(names)})", path, data, ("limits", "parameters"),
+                ", ".join(missing))
+
+
+def _driver_instance(role: str, dev: DeviceSection):
+    """The configured driver built (not opened) from its settings as written, or None when the
+    settings are completed only at start-up (a simulated device's address) or invalid."""
+    from drivers import registry
+
+    try:
+        cls = registry.driver_class(role, dev.driver)
+        model = getattr(cls, "Settings", None) or getattr(cls, "settings_model", None)
+        return cls(model.model_validate(dev.settings)) if model is not None else None
+    except Exception:  # noqa: BLE001 - checked (with its own error) by _validate_driver_settings
+        return None
+
+
+def _check_hardware_ranges(cfg: StationConfig, path: Path, data) -> None:
+    """Each target's channel must be one of its supply's channels; every pose of the plan (and
+    the reference pose) must lie in the table driver's travel range (its
+    ``omega_x_range_deg`` / ``omega_z_range_deg`` settings)."""
+    heaters = {h.name: _driver_instance("heater", h) for h in cfg.hardware.heaters}
+    for i, t in enumerate(cfg.targets):
+        drv = heaters.get(t.supply)
+        chans = tuple(drv.channels) if drv is not None else ()
+        if chans and t.channel not in chans:
+            _refuse(f"supply {t.supply!r} has channels {list(chans)} (1-based)", path, data,
+                    ("targets", i, "channel"), t.channel)
+    table = _driver_instance("table", cfg.hardware.table)
+    settings = getattr(table, "settings", None)
+    plan = cfg.pose_plan
+    for axis, rng, ref in (("omega_x", plan.omega_x, plan.reference.omega_x_deg),
+                           ("omega_z", plan.omega_z, plan.reference.omega_z_deg)):
+        travel = getattr(settings, f"{axis}_range_deg", None)
+        if travel is None:
+            continue
+        lo, hi = travel
+        where = f"the table's travel range [{lo:g}, {hi:g}] deg " \
+                f"(hardware.table.settings.{axis}_range_deg)"
+        for key in ("start_deg", "stop_deg"):
+            val = getattr(rng, key)
+            if not lo <= val <= hi:
+                _refuse(f"outside {where}", path, data, ("pose_plan", axis, key), val)
+        if ref is not None and not lo <= ref <= hi:
+            _refuse(f"outside {where}", path, data, ("pose_plan", "reference", f"{axis}_deg"), ref)
+
+
 def parse_config(text: str, path: str | Path = "<config>", *, check_drivers: bool = True) -> LoadedConfig:
     path = Path(path)
     data = load_yaml(text, str(path))
@@ -540,6 +640,9 @@ def parse_config(text: str, path: str | Path = "<config>", *, check_drivers: boo
         cfg = _validate_simulator(cfg, path, data)
     if check_drivers:
         _validate_driver_settings(cfg, path, data)
+    _check_names(cfg, path, data)
+    if check_drivers:
+        _check_hardware_ranges(cfg, path, data)
     return LoadedConfig(cfg, path, text, plain(data))
 
 
