@@ -103,3 +103,60 @@ def test_kill_9_mid_sweep_then_resume(sims, tmp_path):
     for k in ("u0", "v0", "k", "s", "a0"):
         tol = 5 * max(res["std"][k], res2["std"][k]) + 1e-6
         assert abs(res["intrinsics"][k] - res2["intrinsics"][k]) <= tol, k
+
+
+def test_resume_with_fresh_simulators(tmp_path):
+    """Without --sim-endpoints `irhs run` starts the config's simulators itself; after kill -9
+    they go with it, so `--resume` starts fresh ones (table not homed, heaters cold and off, the
+    unit just powered up): hardware state is re-established and the sweep continues with the
+    poses not yet captured, the journaled ones kept as they are."""
+    loaded, text = small_config(tmp_path)
+    cfg_file = tmp_path / "sim_small.yaml"
+    cfg_file.write_text(text)
+    runs = tmp_path / "runs"
+
+    def irhs(*extra):
+        return subprocess.Popen([sys.executable, "-m", "host.cli", "run", "--config",
+                                 str(cfg_file), "--runs-dir", str(runs), "--sequence",
+                                 "calibrate", "--serial", SERIAL, "--operator", "tester",
+                                 "--quiet", *extra],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    p = irhs()
+    t0, rd = time.monotonic(), None
+    while time.monotonic() - t0 < 90:
+        dirs = list(runs.glob("2*")) if runs.exists() else []
+        if dirs:
+            rd = dirs[0]
+            if sum(e["kind"] == "pose_captured" for e in _journal(rd)) >= 15:
+                break
+        time.sleep(0.01)
+    os.kill(p.pid, signal.SIGKILL)
+    p.communicate()
+    assert rd is not None and load_record(rd).outcome is None
+    before = [e for e in _journal(rd) if e["kind"] == "pose_captured"]
+    assert 15 <= len(before) < 35, len(before)
+
+    r = irhs("--resume", rd.name)
+    out, err = r.communicate(timeout=180)
+    assert r.returncode == 0, err + out
+    rec = load_record(rd)
+    assert rec.outcome is Outcome.PASS and rec.resumed == 1 and rec.interrupted_steps
+    # hardware state re-established on the fresh simulators before the sweep went on
+    names = [s.name for s in rec.steps]
+    for step in ("identify", "safe_state", "home", "heaters_on", "thermal_stability", "sweep"):
+        assert rec.step(step).outcome is Outcome.PASS, step
+    assert names.index("thermal_stability") < names.index("sweep")
+    assert rec.step("sweep").data["resumed_with_poses"] >= len(before)
+    journal = _journal(rd)
+    captured = [e["pose"] for e in journal if e["kind"] in ("pose_captured", "pose_skipped")]
+    assert len(captured) == len(set(captured)) == 56, "a pose was captured twice"
+    after = {e["pose"]: e for e in journal if e["kind"] == "pose_captured"}
+    for e in before:
+        assert after[e["pose"]]["rows"] == e["rows"]
+    obs = read_obs_csv(rd / "observations.csv")
+    cfg = load_config(rd / "config.yaml", check_drivers=False).config
+    ref = calibrate(obs, guess_of(cfg), cfg.estimator.options())
+    res = json.loads((rd / "result.json").read_text())
+    assert res["mre_px"] == pytest.approx(ref.mre_px, abs=1e-12)
+    assert rec.upload is not None and rec.upload.readback_equal and rec.upload.committed
