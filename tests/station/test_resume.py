@@ -37,7 +37,11 @@ def sims(tmp_path_factory):
 
 
 def _irhs(sims, runs, *extra):
-    return subprocess.Popen([sys.executable, "-m", "host.cli", "run", *sims.cli, "--runs-dir",
+    return _irhs_cli(sims.cli, runs, *extra)
+
+
+def _irhs_cli(cli, runs, *extra):
+    return subprocess.Popen([sys.executable, "-m", "host.cli", "run", *cli, "--runs-dir",
                              str(runs), "--sequence", "calibrate", "--serial", SERIAL,
                              "--operator", "tester", "--quiet", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -48,25 +52,29 @@ def _journal(rd):
     return [json.loads(l) for l in p.read_text().splitlines()] if p.exists() else []
 
 
-def test_kill_9_mid_sweep_then_resume(sims, tmp_path):
-    sims.control.call("reset")
-    runs = tmp_path / "runs"
-    p = _irhs(sims, runs)
-    t0 = time.monotonic()
-    rd = None
+def _kill_9_mid_sweep(p, runs, n_poses=15):
+    """kill -9 of the run ``p`` once ``n_poses`` poses are journaled: (run dir, those entries)."""
+    t0, rd = time.monotonic(), None
     while time.monotonic() - t0 < 90:
-        dirs = [d for d in runs.glob("2*")] if runs.exists() else []
+        dirs = list(runs.glob("2*")) if runs.exists() else []
         if dirs:
             rd = dirs[0]
-            if sum(e["kind"] == "pose_captured" for e in _journal(rd)) >= 15:
+            if sum(e["kind"] == "pose_captured" for e in _journal(rd)) >= n_poses:
                 break
         time.sleep(0.01)
     os.kill(p.pid, signal.SIGKILL)
     p.communicate()
     assert rd is not None
     before = [e for e in _journal(rd) if e["kind"] == "pose_captured"]
-    assert 15 <= len(before) < 35, len(before)
+    assert n_poses <= len(before) < n_poses + 20, len(before)
     assert load_record(rd).outcome is None           # crashed: no verdict
+    return rd, before
+
+
+def test_kill_9_mid_sweep_then_resume(sims, tmp_path):
+    sims.control.call("reset")
+    runs = tmp_path / "runs"
+    rd, before = _kill_9_mid_sweep(_irhs(sims, runs), runs)
     # nothing drove the safe state (kill -9): the simulated heaters are still on
     assert any(h["output_on"] for h in sims.control.state()["heaters"].values())
 
@@ -114,30 +122,10 @@ def test_resume_with_fresh_simulators(tmp_path):
     cfg_file = tmp_path / "sim_small.yaml"
     cfg_file.write_text(text)
     runs = tmp_path / "runs"
+    cli = ["--config", str(cfg_file)]
+    rd, before = _kill_9_mid_sweep(_irhs_cli(cli, runs), runs)
 
-    def irhs(*extra):
-        return subprocess.Popen([sys.executable, "-m", "host.cli", "run", "--config",
-                                 str(cfg_file), "--runs-dir", str(runs), "--sequence",
-                                 "calibrate", "--serial", SERIAL, "--operator", "tester",
-                                 "--quiet", *extra],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-    p = irhs()
-    t0, rd = time.monotonic(), None
-    while time.monotonic() - t0 < 90:
-        dirs = list(runs.glob("2*")) if runs.exists() else []
-        if dirs:
-            rd = dirs[0]
-            if sum(e["kind"] == "pose_captured" for e in _journal(rd)) >= 15:
-                break
-        time.sleep(0.01)
-    os.kill(p.pid, signal.SIGKILL)
-    p.communicate()
-    assert rd is not None and load_record(rd).outcome is None
-    before = [e for e in _journal(rd) if e["kind"] == "pose_captured"]
-    assert 15 <= len(before) < 35, len(before)
-
-    r = irhs("--resume", rd.name)
+    r = _irhs_cli(cli, runs, "--resume", rd.name)
     out, err = r.communicate(timeout=180)
     assert r.returncode == 0, err + out
     rec = load_record(rd)
