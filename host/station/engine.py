@@ -5,17 +5,25 @@ the safe state on every exit path.
 Outcomes (measurement, step, run): PASS / FAIL / ERROR / ABORTED (steps also SKIPPED).
 * a measurement outside its limits -> the step FAILs (a recorded outcome, not an exception);
 * ``ctx.fail(msg)`` -> the step FAILs with that message;
-* an exception -> ERROR (a driver fault, a watchdog trip, a bug), Ctrl-C / SIGTERM -> ABORTED;
+* an exception -> ERROR (a driver fault, a watchdog trip, a bug), Ctrl-C / SIGTERM / SIGHUP ->
+  ABORTED;
+* a teardown that raises or overruns the teardown timeout -> the step is ERROR (it was not left
+  in a known state); a hung teardown is interrupted by the watchdog like a hung main part, so no
+  abandoned teardown keeps calling drivers next to the later steps;
 * a step that does not PASS ends the run: the safe state is driven at once, later steps are
   SKIPPED except ``always`` steps (cleanup, e.g. heaters off), which run with the teardown timeout.
 Retries: a step is re-run (setup again) up to ``steps.<name>.retries`` times when it raised a
-:class:`drivers.errors.CommsError` or hit its timeout; a FAIL or a hardware fault is never retried.
+:class:`drivers.errors.CommsError` (not a :class:`drivers.errors.HardwareFault`) and its teardown
+succeeded. A FAIL, a hardware fault, a failed teardown and every watchdog trip are never retried:
+a step that overran its ``timeout_s`` is a watchdog trip (the safe state has been driven, the
+heaters are off), so it ends the run as ERROR.
 
 The record (record.json) is written atomically after every step and each step is journaled, so a
 crash loses nothing finished; see :mod:`host.station.store`.
 """
 from __future__ import annotations
 
+import threading
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -26,7 +34,7 @@ from host import __version__
 from host.errors import StationError
 from host.station.record import (ErrorInfo, FailureReason, MeasurementRecord, Outcome, RunRecord,
                                  StepRecord, evaluate, evaluate_limit, now_iso)
-from host.station.safety import (StepTimeout, Terminated, WatchdogTrip, deferred_interrupts,
+from host.station.safety import (Terminated, WatchdogTrip, deferred_interrupts,
                                  install_signal_handlers, _call_with_timeout)
 
 
@@ -144,16 +152,31 @@ class Engine:
         self._aborted = False
         self._errored = False
         self.teardown_timeout_s = cfg.safety.teardown_timeout_s
+        self.emit_errors = 0       # events the sink raised on (counted into the record)
+        self._sink_errors0 = self._safety_errors0 = 0
 
     def emit(self, kind: str, message: str = "", **data):
+        """Report an event; a sink that raises is counted, never raised into the run."""
         if self.events is not None:
-            self.events.emit(kind, message, **data)
+            try:
+                self.events.emit(kind, message, **data)
+            except Exception:  # noqa: BLE001 - the record is the durable result, not the log
+                self.emit_errors += 1
+
+    def _event_errors(self) -> int:
+        """Events lost during this run: raised by the sink, or swallowed by it (its own count)."""
+        n = self.emit_errors + getattr(self.events, "write_errors", 0) - self._sink_errors0
+        if self.safety is not None:
+            n += getattr(self.safety, "emit_errors", 0) - self._safety_errors0
+        return n
 
     # ---------------------------------------------------------------------------------- the run
     def run(self, steps: list[Step]) -> Outcome:
         """Run the steps; always ends in the safe state and a final record. Returns the outcome.
         Ctrl-C / SIGTERM become ABORTED (not re-raised): the caller sees ``record.outcome``."""
         restore = install_signal_handlers(self.safety, self.emit)
+        self._sink_errors0 = getattr(self.events, "write_errors", 0)
+        self._safety_errors0 = getattr(self.safety, "emit_errors", 0)
         # cycle time accumulates over a crash and its resume
         self._wall0 = time.monotonic() - self.record.cycle_time.get("wall_s", 0.0)
         self._virt0 = (self.clock.now_s() - self.record.cycle_time.get("virtual_s", 0.0)
@@ -171,7 +194,7 @@ class Engine:
                     # an interrupt between steps (outside a step's own handling)
                     self._aborted = self._ended = True
                     what = "operator abort (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) \
-                        else "terminated (SIGTERM)"
+                        else f"terminated ({exc or 'SIGTERM'})"
                     self.emit("info", f"{what} at step {step.name}")
                     if self.record.failure is None:
                         self.record.failure = FailureReason(step=step.name, message=what)
@@ -184,7 +207,11 @@ class Engine:
                                                             message=f"watchdog: {exc}")
         finally:
             with deferred_interrupts(self.emit) as d:
-                self._final_safe_state()
+                try:
+                    self._final_safe_state()
+                except Exception as exc:  # noqa: BLE001 - a bug here must not skip the record
+                    self.record.summary["safe_state_problems"] = [f"safe state raised: {exc!r}"]
+                    self.record.summary["safe_state_confirmed"] = False
                 self._finish()
                 if d.received:
                     self._aborted = True
@@ -215,7 +242,8 @@ class Engine:
                 # an always step (heaters off) drives the safe state: a Ctrl-C arriving in it
                 # (e.g. the second one of a double Ctrl-C) is logged and ends the run ABORTED
                 # after the step, never cuts it short
-                with deferred_interrupts(self.emit) as d:
+                # (the watchdog's interrupt still raises: a hung always step is cut at its timeout)
+                with deferred_interrupts(self.emit, trips=self.safety) as d:
                     outcome, exc = self._attempt(step, ctx, max(opts.timeout_s,
                                                                 self.teardown_timeout_s))
                 if d.received:
@@ -225,7 +253,8 @@ class Engine:
                             step=step.name, message="operator abort (Ctrl-C) during " + step.name)
             else:
                 outcome, exc = self._attempt(step, ctx, opts.timeout_s)
-            retryable = isinstance(exc, (CommsError, StepTimeout)) and not isinstance(exc, HardwareFault)
+            retryable = (isinstance(exc, CommsError) and not isinstance(exc, HardwareFault)
+                         and "teardown_error" not in rec.data)
             if self.safety is not None and len(self.safety.trips) > trips0:
                 # the watchdog forced the safe state during this attempt: whatever the call
                 # that was interrupted raised, the step is an ERROR and is not retried
@@ -288,7 +317,7 @@ class Engine:
             outcome, err = Outcome.ABORTED, exc
             ctx.step.error = ErrorInfo(type=type(exc).__name__,
                                        message="operator abort (Ctrl-C)" if isinstance(exc, KeyboardInterrupt)
-                                       else "terminated (SIGTERM)")
+                                       else f"terminated ({exc or 'SIGTERM'})")
             ctx.step.message = ctx.step.error.message
         except WatchdogTrip as exc:
             outcome, err = Outcome.ERROR, exc
@@ -307,18 +336,58 @@ class Engine:
             if self.safety is not None:
                 self.safety.clear_deadline()
             if step.teardown is not None:
-                with deferred_interrupts(self.emit) as d:
-                    self._teardown(step, ctx)
-                if d.received and outcome is Outcome.PASS:
+                problem, received = self._teardown(step, ctx)
+                if problem is not None and outcome in (Outcome.PASS, Outcome.FAIL):
+                    # the step did not leave the station in a known state: not a PASS (or FAIL)
+                    before = ctx.step.message
+                    outcome = Outcome.ERROR
+                    ctx.step.message = f"teardown failed: {problem}" + (f" ({before})" if before
+                                                                         else "")
+                    if ctx.step.error is None:
+                        ctx.step.error = ErrorInfo(type="TeardownError", message=problem)
+                if received and outcome is Outcome.PASS:
                     outcome = Outcome.ABORTED
                     ctx.step.message = "operator abort during teardown"
         return outcome, err
 
-    def _teardown(self, step: Step, ctx: StepContext):
-        ok, res = _call_with_timeout(lambda: step.teardown(ctx), self.teardown_timeout_s)
-        if not ok:
-            self.emit("warning", f"step {step.name}: teardown failed: {res}", step=step.name)
-            ctx.step.data["teardown_error"] = str(res)
+    def _teardown(self, step: Step, ctx: StepContext) -> tuple[str | None, list[str]]:
+        """Run the step's teardown with the teardown timeout; Ctrl-C / SIGTERM / SIGHUP inside are
+        deferred. Returns (problem or None, the signals deferred).
+
+        With a watchdog that can interrupt the main thread (a run in the main thread), the
+        teardown runs here, under a deadline: a hung one is interrupted by the watchdog (which
+        drives the safe state first), so nothing is left running. Otherwise (no safety
+        controller, or not the main thread) it runs in a helper thread that is abandoned at the
+        timeout; the step is then ERROR and the run ends in the safe state, but that thread
+        cannot be stopped."""
+        problem = None
+        received: list[str] = []
+        s = self.safety
+        try:
+            if s is not None and s.interrupt_main and \
+                    threading.current_thread() is threading.main_thread():
+                with deferred_interrupts(self.emit, trips=s) as d:
+                    received = d.received
+                    s.set_deadline(f"{step.name} (teardown)", self.teardown_timeout_s)
+                    try:
+                        step.teardown(ctx)
+                    finally:
+                        s.clear_deadline()
+            else:
+                with deferred_interrupts(self.emit) as d:
+                    received = d.received
+                    ok, res = _call_with_timeout(lambda: step.teardown(ctx),
+                                                 self.teardown_timeout_s)
+                if not ok:
+                    problem = f"{type(res).__name__}: {res}"
+        except WatchdogTrip as exc:
+            problem = f"watchdog: {exc}"
+        except Exception as exc:  # noqa: BLE001 - recorded on the step
+            problem = f"{type(exc).__name__}: {exc}"
+        if problem is not None:
+            self.emit("warning", f"step {step.name}: teardown failed: {problem}", step=step.name)
+            ctx.step.data["teardown_error"] = problem
+        return problem, received
 
     def _failure_reason(self, rec: StepRecord) -> FailureReason:
         bad = next((m for m in rec.measurements if m.outcome is Outcome.FAIL), None)
@@ -361,6 +430,9 @@ class Engine:
             self.record.summary["safe_state_confirmed"] = True
 
     def _finish(self):
+        lost = self._event_errors()
+        if lost > 0:
+            self.record.summary["event_errors"] = lost    # the event log is incomplete
         outs = [s.outcome for s in self.record.steps]
         if self._aborted:
             outs.append(Outcome.ABORTED)

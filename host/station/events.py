@@ -20,7 +20,12 @@ def _now_iso() -> str:
 
 
 class EventLog:
-    """Fan-out of events to a JSONL file and a terminal. Thread-safe (the watchdog emits too)."""
+    """Fan-out of events to a JSONL file and a terminal. Thread-safe (the watchdog emits too).
+
+    ``emit`` never raises for a sink that cannot be written (disk full, a closed terminal pipe):
+    the safety code emits too, and must go on. Such failures are counted in ``write_errors``
+    (the last one in ``last_write_error``); a file failure is also reported once on the terminal,
+    and the engine puts the count into the run record."""
 
     def __init__(self, *, terminal: TextIO | None = sys.stderr, quiet: bool = False):
         self._lock = threading.Lock()
@@ -32,6 +37,9 @@ class EventLog:
         self._last_progress_print = 0.0
         self._progress_open = False
         self._progress_step: dict[str, int] = {}
+        self.write_errors = 0
+        self.last_write_error: str | None = None
+        self._file_error_reported = False
 
     def attach(self, path: Path, run_id: str) -> None:
         """Start writing to ``path`` (append: a resumed run continues its log)."""
@@ -57,13 +65,30 @@ class EventLog:
               "run_id": self.run_id, "message": message, **data}
         with self._lock:
             if self._file is not None:
-                self._file.write(json.dumps(ev, default=str) + "\n")
-                self._file.flush()
-            if kind == "progress":
-                self._print_progress(data)
-            elif message and not self.quiet and self.terminal is not None:
-                self._end_progress_line()
-                print(f"[{ev['t'][11:19]}] {message}", file=self.terminal, flush=True)
+                try:
+                    self._file.write(json.dumps(ev, default=str) + "\n")
+                    self._file.flush()
+                except (OSError, ValueError) as exc:     # ValueError: a closed file
+                    self._write_failed("event log file", exc)
+            try:
+                if kind == "progress":
+                    self._print_progress(data)
+                elif message and not self.quiet and self.terminal is not None:
+                    self._end_progress_line()
+                    print(f"[{ev['t'][11:19]}] {message}", file=self.terminal, flush=True)
+            except (OSError, ValueError) as exc:
+                self._write_failed("terminal", exc)
+
+    def _write_failed(self, sink: str, exc: Exception) -> None:
+        self.write_errors += 1
+        self.last_write_error = f"{sink}: {type(exc).__name__}: {exc}"
+        if sink != "terminal" and not self._file_error_reported and self.terminal is not None:
+            self._file_error_reported = True
+            try:
+                print(f"warning: events not written to the {self.last_write_error}",
+                      file=self.terminal, flush=True)
+            except (OSError, ValueError):
+                pass                    # the terminal's own failures are counted on their own
 
     # -- terminal progress bar (throttled, one line rewritten with \r when the terminal is a tty)
     def _print_progress(self, d):

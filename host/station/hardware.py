@@ -119,30 +119,69 @@ def build_hardware(cfg, endpoints: dict | None = None) -> Hardware:
                     sensor=make("sensor", hw.sensor))
 
 
+def _close_all(drivers) -> None:
+    for d in drivers:
+        try:
+            d.close()
+        except Exception:  # noqa: BLE001 - close every driver
+            pass
+
+
 def backup_factory(cfg, endpoints: dict | None = None):
-    """A callable opening second connections to the table and supplies, for the watchdog."""
+    """A callable opening second connections to the table and supplies, for the watchdog. A
+    partial failure closes the connections it opened (none leaks) and re-raises."""
     def open_backup():
         hw = cfg.hardware
-        table = make_driver("table", hw.table, endpoints, sim_device_options(cfg, hw.table)).open()
-        sup = {h.name: make_driver("heater", h, endpoints, sim_device_options(cfg, h)).open()
-               for h in hw.heaters}
+        opened = []
+        try:
+            table = make_driver("table", hw.table, endpoints, sim_device_options(cfg, hw.table))
+            opened.append(table.open())
+            sup = {}
+            for h in hw.heaters:
+                sup[h.name] = make_driver("heater", h, endpoints, sim_device_options(cfg, h))
+                opened.append(sup[h.name].open())
+        except BaseException:
+            _close_all(opened)
+            raise
         return table, sup
     return open_backup
 
 
-def open_hardware(cfg, endpoints: dict | None = None) -> Hardware:
-    """Build and open every driver; a failure closes what was opened and raises SafetyError."""
-    hwb = build_hardware(cfg, endpoints)
+def open_safely(hwb: Hardware, *, action_timeout_s: float) -> Hardware:
+    """Open the bundle so that no failure leaves heaters powered: the table and the supplies
+    first, then their safe state (outputs off, axes stopped: after a crash or a power loss of the
+    PC they may still be on), the sensor last. If any driver fails to open, whatever did open is
+    driven to the safe state and closed, then SafetyError (naming the safe state's problems, if
+    any) is raised. Each safe-state action runs with ``action_timeout_s``."""
+    from host.station.safety import SafetyController
+
     opened = []
+
+    def safe_state_of_opened(reason: str) -> list[str]:
+        table = hwb.table if any(d is hwb.table for d in opened) else None
+        sup = {n: s for n, s in hwb.supplies.items() if any(d is s for d in opened)}
+        return SafetyController(table, sup, action_timeout_s=action_timeout_s).safe_state(reason)
+
     try:
-        for d in hwb.drivers():
+        for d in [hwb.table, *hwb.supplies.values()]:
             d.open()
             opened.append(d)
-    except DriverError as exc:
-        for d in opened:
-            try:
-                d.close()
-            except Exception:  # noqa: BLE001
-                pass
-        raise SafetyError(f"cannot connect to the station hardware: {exc}") from exc
+        safe_state_of_opened("opening the station, before the sensor")
+        hwb.sensor.open()
+    except BaseException as exc:
+        problems = safe_state_of_opened("a driver failed to open")
+        _close_all(opened + [hwb.sensor])
+        if isinstance(exc, (DriverError, OSError)):
+            extra = ("; the safe state of the opened drivers failed too: " + "; ".join(problems)
+                     if problems else "")
+            raise SafetyError(f"cannot connect to the station hardware: {exc}{extra}") from exc
+        raise
     return hwb
+
+
+def open_hardware(cfg, endpoints: dict | None = None) -> Hardware:
+    """Build and open every driver through :func:`open_safely` (table and supplies first and in
+    their safe state, the sensor last; a failure safe-states and closes what opened, then raises
+    SafetyError)."""
+    return open_safely(build_hardware(cfg, endpoints),
+                       action_timeout_s=cfg.safety.teardown_timeout_s)

@@ -4,19 +4,23 @@ Safe state = every heater output off and both table axes stopped, confirmed by r
 :class:`SafetyController` drives it
 
 * on demand (``safe_state(reason)``): at start-up before anything else, after a failing step, on
-  every exit path of a run (normal end, exception, Ctrl-C incl. a second one, SIGTERM);
+  every exit path of a run (normal end, exception, Ctrl-C incl. a second one, SIGTERM, SIGHUP);
 * from its watchdog thread, without the sequence's help, when
-  - the heaters have been on longer than ``max_heater_on_time_s`` (wall clock),
+  - the heaters have been on longer than ``max_heater_on_time_s`` (the hardware's clock; host
+    monotonic time when that clock cannot be read),
   - the sequence has not sent a heartbeat for ``heartbeat_timeout_s`` while heaters are on
     (a hung driver call), or
   - the current step's deadline (its ``timeout_s``) has passed.
   The watchdog uses *backup* driver instances (second connections opened for this purpose) when
   the station provides them, because the primary instance may be stuck inside the hung call; then
   it interrupts the main thread (SIGUSR1 -> :class:`WatchdogTrip` raised there), which also breaks
-  a blocking socket read.
+  a blocking socket read. A backup link that fails is dropped (closed; reopened at the next trip)
+  and the primary connection is tried as well.
 
 Every driver action of the safe state runs with a timeout in a helper thread, so a hung driver
-cannot stop the other actions (each problem is reported, not raised).
+cannot stop the other actions (each problem is reported, not raised). The watchdog drives the
+safe state before it reports anything, and a failing event sink (disk full, a closed terminal
+pipe) is counted in ``emit_errors``, never raised into the safety code.
 """
 from __future__ import annotations
 
@@ -36,22 +40,35 @@ class StepTimeout(WatchdogTrip):
     """A step ran past its ``timeout_s``."""
 
 
-def _call_with_timeout(fn: Callable, timeout_s: float):
+def _call_with_timeout(fn: Callable, timeout_s: float, on_late: Callable | None = None):
     """Run ``fn()`` in a daemon thread; returns (ok, result_or_exception). A call that does not
-    return in time is abandoned (reported as a TimeoutError)."""
+    return in time is abandoned (reported as a TimeoutError); if it returns later after all,
+    ``on_late(result)`` gets the result (e.g. to close a connection nobody will use)."""
     box: dict = {}
+    lock = threading.Lock()
 
     def target():
         try:
-            box["result"] = fn()
+            result = fn()
         except BaseException as exc:  # noqa: BLE001 - reported to the caller
             box["error"] = exc
+            return
+        with lock:
+            box["result"] = result
+            late = box.get("abandoned", False)
+        if late and on_late is not None:
+            try:
+                on_late(result)
+            except Exception:  # noqa: BLE001 - best effort clean-up of an abandoned call
+                pass
 
     t = threading.Thread(target=target, daemon=True, name="safe-state-action")
     t.start()
     t.join(timeout_s)
-    if t.is_alive():
-        return False, TimeoutError(f"no return within {timeout_s:g} s")
+    with lock:
+        if t.is_alive() and "result" not in box:
+            box["abandoned"] = True
+            return False, TimeoutError(f"no return within {timeout_s:g} s")
     if "error" in box:
         return False, box["error"]
     return True, box.get("result")
@@ -73,6 +90,7 @@ class SafetyController:
         self.table = table
         self.supplies = dict(supplies)
         self.emit = emit or (lambda kind, message="", **d: None)
+        self.emit_errors = 0          # events the sink failed to take (never raised here)
         self.max_heater_on_time_s = max_heater_on_time_s
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self.period_s = period_s
@@ -83,7 +101,11 @@ class SafetyController:
         self._on_clock = on_time_clock or time.monotonic
         self._backup = None
         self._lock = threading.RLock()
-        self._heaters_on_since: float | None = None
+        #: heaters on since: host monotonic time (always) and the on-time clock's time (None when
+        #: that clock could not be read at switch-on)
+        self._on_since_host: float | None = None
+        self._on_since_clock: float | None = None
+        self._clock_warned = False
         self._last_heartbeat = time.monotonic()
         self._deadline: tuple[str, float, float] | None = None   # (step, timeout_s, t_end)
         self._thread: threading.Thread | None = None
@@ -96,22 +118,51 @@ class SafetyController:
         #: (install_signal_handlers), never into a process whose default action is to die
         self.interrupt_main = False
         self.history: list[dict] = []   # every safe-state action: reason, problems, time
+        self.watchdog_errors = 0        # exceptions caught in the watchdog loop (it keeps running)
+
+    def _emit(self, kind: str, message: str = "", **data) -> None:
+        """The event sink, guarded: a sink that raises must not stop a safety action."""
+        try:
+            self.emit(kind, message, **data)
+        except Exception:  # noqa: BLE001 - counted; the safety code goes on
+            self.emit_errors += 1
 
     # ----------------------------------------------------------------------------- sequence API
     def heaters_on(self) -> None:
         """Call right before switching any heater output on (starts the on-time clock)."""
         with self._lock:
-            if self._heaters_on_since is None:
-                self._heaters_on_since = self._on_clock()
+            if self._on_since_host is None:
+                self._on_since_host = time.monotonic()
+                try:
+                    self._on_since_clock = self._on_clock()
+                except Exception as exc:  # noqa: BLE001 - the guard then runs on host time
+                    self._on_since_clock = None
+                    self._clock_fallback(exc)
             self._last_heartbeat = time.monotonic()
 
     @property
     def heaters_are_on(self) -> bool:
-        return self._heaters_on_since is not None
+        return self._on_since_host is not None
 
     def heater_on_time_s(self) -> float:
-        t0 = self._heaters_on_since
-        return 0.0 if t0 is None else self._on_clock() - t0
+        """How long the heaters have been on: by the on-time clock (the hardware's), by host
+        monotonic time when that clock cannot be read. 0 when they are off."""
+        with self._lock:
+            host0, clock0 = self._on_since_host, self._on_since_clock
+        if host0 is None:
+            return 0.0
+        if clock0 is not None:
+            try:
+                return self._on_clock() - clock0
+            except Exception as exc:  # noqa: BLE001 - the clock's link is down: host time
+                self._clock_fallback(exc)
+        return time.monotonic() - host0
+
+    def _clock_fallback(self, exc: Exception) -> None:
+        if not self._clock_warned:
+            self._clock_warned = True
+            self._emit("warning", f"heater on-time clock unreadable ({exc}): the on-time guard "
+                       "uses host time")
 
     def heartbeat(self) -> None:
         self._last_heartbeat = time.monotonic()
@@ -130,29 +181,56 @@ class SafetyController:
         """Switch every heater output off, stop the table, confirm both. Returns the problems met
         (empty list: confirmed safe). Never raises for a driver problem."""
         with self._lock:
-            problems = self._drive_safe(self._backup_drivers() if use_backup else None)
-            if problems and not use_backup and self._backup_factory is not None:
+            backup = self._backup_drivers() if use_backup else None
+            problems = self._drive_safe(backup)
+            if problems and backup is not None:
+                # the backup link failed (stale connection, a one-client box, a shared RTU line):
+                # drop it (reopened at the next trip) and try the primary connection too
+                self._drop_backup()
+                more = self._drive_safe(None)
+                problems = ([] if not more else [f"backup: {p}" for p in problems]
+                            + [f"primary: {p}" for p in more])
+            elif problems and not use_backup and self._backup_factory is not None:
                 # the primary connection failed: try the independent one before giving up
-                more = self._drive_safe(self._backup_drivers())
-                problems = [f"primary: {p}" for p in problems] + [f"backup: {p}" for p in more]
-                if not more:
-                    problems = []
+                backup = self._backup_drivers()
+                if backup is not None:
+                    more = self._drive_safe(backup)
+                    problems = ([] if not more else [f"primary: {p}" for p in problems]
+                                + [f"backup: {p}" for p in more])
+                    if more:
+                        self._drop_backup()
             if not problems:
-                self._heaters_on_since = None
+                self._on_since_host = self._on_since_clock = None
+                self._clock_warned = False
             self.history.append({"reason": reason, "problems": problems, "t": time.monotonic()})
-            self.emit("safe_state", f"safe state ({reason}): "
+            self._emit("safe_state", f"safe state ({reason}): "
                       + ("heaters off, table stopped" if not problems else "; ".join(problems)),
                       reason=reason, problems=problems, confirmed=not problems)
             return problems
 
     def _backup_drivers(self):
         if self._backup is None and self._backup_factory is not None:
-            ok, res = _call_with_timeout(self._backup_factory, self.action_timeout_s)
+            ok, res = _call_with_timeout(self._backup_factory, self.action_timeout_s,
+                                         on_late=self._close_drivers)
             if ok:
                 self._backup = res
             else:
-                self.emit("warning", f"backup safety connection failed: {res}")
+                self._emit("warning", f"backup safety connection failed: {res}")
         return self._backup
+
+    def _drop_backup(self) -> None:
+        """Forget the backup connections (the next trip reopens them) and close them in the
+        background (a stale link must not delay the safe state's next attempt)."""
+        old, self._backup = self._backup, None
+        if old is not None:
+            threading.Thread(target=self._close_drivers, args=(old,), daemon=True,
+                             name="close-backup").start()
+
+    def _close_drivers(self, drivers) -> None:
+        table, supplies = drivers
+        for d in [table, *supplies.values()]:
+            if d is not None:
+                _call_with_timeout(d.close, self.action_timeout_s)
 
     def _drive_safe(self, drivers) -> list[str]:
         table, supplies = drivers if drivers is not None else (self.table, self.supplies)
@@ -207,43 +285,44 @@ class SafetyController:
             self._thread = None
 
     def close_backup(self) -> None:
-        if self._backup is not None:
-            table, supplies = self._backup
-            for d in [table, *supplies.values()]:
-                if d is not None:
-                    _call_with_timeout(d.close, self.action_timeout_s)
-            self._backup = None
+        old, self._backup = self._backup, None
+        if old is not None:
+            self._close_drivers(old)
 
     def _watch(self) -> None:
         while not self._stop.wait(self.period_s):
-            reason, exc = self._check()
-            if reason is None:
-                continue
-            self.trip_reason, self.trip_exc = reason, exc
-            self.trips.append(reason)
-            self.emit("watchdog", f"WATCHDOG: {reason}", reason=reason)
-            self.safe_state(f"watchdog: {reason}", use_backup=self._backup_factory is not None)
-            with self._lock:
-                self._deadline = None
-            if self.interrupt_main and self._main_ident is not None:
-                try:
-                    signal.pthread_kill(self._main_ident, signal.SIGUSR1)
-                except (OSError, ValueError):
-                    pass
+            try:
+                self._watch_once()
+            except Exception:  # noqa: BLE001 - the watchdog must outlive any one failure
+                self.watchdog_errors += 1
+
+    def _watch_once(self) -> None:
+        reason, exc = self._check()
+        if reason is None:
+            return
+        self.trip_reason, self.trip_exc = reason, exc
+        self.trips.append(reason)
+        # the safe state first, the report after: a failing event sink cannot stop the action
+        self.safe_state(f"watchdog: {reason}", use_backup=self._backup_factory is not None)
+        with self._lock:
+            self._deadline = None
+        if self.interrupt_main and self._main_ident is not None:
+            try:
+                signal.pthread_kill(self._main_ident, signal.SIGUSR1)
+            except (OSError, ValueError):
+                pass
+        self._emit("watchdog", f"WATCHDOG: {reason}", reason=reason)
 
     def _check(self):
         now = time.monotonic()
         with self._lock:
             dl = self._deadline
-            on_since = self._heaters_on_since
+            on_since = self._on_since_host
             hb = self._last_heartbeat
         if dl is not None and now > dl[2]:
             return f"step {dl[0]!r} exceeded its timeout of {dl[1]:g} s", StepTimeout
         if on_since is not None:
-            try:
-                on_s = self._on_clock() - on_since
-            except Exception:  # noqa: BLE001 - the clock's link is down: judge by wall time
-                on_s = 0.0
+            on_s = self.heater_on_time_s()
             if on_s > self.max_heater_on_time_s:
                 return (f"heaters on for {on_s:.0f} s, over the maximum on-time of "
                         f"{self.max_heater_on_time_s:g} s"), WatchdogTrip
@@ -260,22 +339,33 @@ class SafetyController:
             raise self.trip_exc(reason)
 
 
+#: signals that end a run like Ctrl-C (ABORTED after the safe state): SIGTERM, and SIGHUP (the
+#: operator's SSH session or terminal went away; the default action would kill the process with
+#: the heaters on)
+TERMINATING_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+
+
 def install_signal_handlers(safety: SafetyController | None, emit: Callable):
-    """Install the run's handlers: SIGTERM -> :class:`Terminated`, SIGUSR1 -> watchdog trip.
-    Returns a function restoring the previous handlers. Main thread only."""
+    """Install the run's handlers: SIGTERM and SIGHUP -> :class:`Terminated`, SIGUSR1 -> watchdog
+    trip. Returns a function restoring the previous handlers. Main thread only."""
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
-    prev = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGUSR1)}
+    prev = {s: signal.getsignal(s) for s in (*TERMINATING_SIGNALS, signal.SIGUSR1)}
 
     def on_term(signum, frame):
-        emit("info", "SIGTERM received: aborting, driving the safe state")
-        raise Terminated("SIGTERM")
+        name = signal.Signals(signum).name
+        try:
+            emit("info", f"{name} received: aborting, driving the safe state")
+        except Exception:  # noqa: BLE001 - a failing sink must not hide the abort
+            pass
+        raise Terminated(name)
 
     def on_usr1(signum, frame):
         if safety is not None:
             safety.raise_trip()
 
-    signal.signal(signal.SIGTERM, on_term)
+    for s in TERMINATING_SIGNALS:
+        signal.signal(s, on_term)
     signal.signal(signal.SIGUSR1, on_usr1)
     if safety is not None:
         safety.interrupt_main = True
@@ -289,21 +379,27 @@ def install_signal_handlers(safety: SafetyController | None, emit: Callable):
 
 
 class Terminated(BaseException):
-    """SIGTERM: handled like Ctrl-C (the run is ABORTED after the safe state)."""
+    """SIGTERM or SIGHUP (the signal's name is the message): handled like Ctrl-C (the run is
+    ABORTED after the safe state)."""
 
 
 class deferred_interrupts:
-    """Context manager for teardown/safe-state code: Ctrl-C and SIGTERM received inside are logged
-    and remembered, not raised, so a second Ctrl-C cannot skip the safe state."""
+    """Context manager for teardown/safe-state code: Ctrl-C, SIGTERM and SIGHUP received inside
+    are logged and remembered, not raised, so a second Ctrl-C cannot skip the safe state.
 
-    def __init__(self, emit: Callable):
+    ``trips``: a :class:`SafetyController` whose watchdog may interrupt the code inside (its
+    SIGUSR1 then raises the trip, as in a step's main part: a hung teardown is interrupted);
+    without it the watchdog's SIGUSR1 is ignored here."""
+
+    def __init__(self, emit: Callable, trips: SafetyController | None = None):
         self.emit = emit
+        self.trips = trips
         self.received: list[str] = []
         self._prev = {}
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
-            for s in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR1):
+            for s in (signal.SIGINT, *TERMINATING_SIGNALS, signal.SIGUSR1):
                 self._prev[s] = signal.getsignal(s)
                 signal.signal(s, self._handler)
         return self
@@ -311,9 +407,14 @@ class deferred_interrupts:
     def _handler(self, signum, frame):
         name = signal.Signals(signum).name
         if signum == signal.SIGUSR1:
+            if self.trips is not None:
+                self.trips.raise_trip()
             return  # the watchdog's interrupt: the safe state is being driven here anyway
         self.received.append(name)
-        self.emit("warning", f"{name} received while driving the safe state: finishing it first")
+        try:
+            self.emit("warning", f"{name} received while driving the safe state: finishing it first")
+        except Exception:  # noqa: BLE001 - a failing sink must not break the safe state
+            pass
 
     def __exit__(self, *exc):
         for s, h in self._prev.items():

@@ -18,9 +18,19 @@ class _Faults:
         self.release = threading.Event()
         self.raise_next: list[Exception] = []
         self.calls: list[str] = []
+        #: persistent faults of one named call: ``fail_on["output_off"] = CommsError(...)`` makes
+        #: every such call raise; a name in ``hang_on`` makes every such call block until released
+        self.fail_on: dict[str, Exception] = {}
+        self.hang_on: set[str] = set()
 
     def check(self, name):
         self.calls.append(name)
+        if name in self.fail_on:
+            raise self.fail_on[name]
+        if name in self.hang_on:
+            while not self.release.is_set():
+                time.sleep(0.01)
+            return
         if self.raise_next:
             raise self.raise_next.pop(0)
         if self.hang.is_set():
@@ -41,7 +51,7 @@ class FakeTable(RotaryTable):
         self.stops = 0
 
     def _open(self):
-        pass
+        self.f.check("open")
 
     def _close(self):
         pass
@@ -84,7 +94,7 @@ class FakeSupply(HeaterSupply):
         self.off_calls = 0
 
     def _open(self):
-        pass
+        self.f.check("open")
 
     def _close(self):
         pass
@@ -109,6 +119,7 @@ class FakeSupply(HeaterSupply):
 
     def output_off(self, channel):
         self.off_calls += 1
+        self.f.check("output_off")
         self.on[channel] = False
 
     def read(self, channel):
@@ -118,4 +129,51 @@ class FakeSupply(HeaterSupply):
                               *self.prot.get(channel, (0.0, 0.0)))
 
 
+class FakeSensor:
+    """Only what start-up needs of a sensor driver: open / close (with the same fault knobs)."""
 
+    name = "fake_sensor"
+
+    def __init__(self):
+        self.f = _Faults()
+        self.is_open = False
+
+    def open(self):
+        self.f.check("open")
+        self.is_open = True
+        return self
+
+    def close(self):
+        self.is_open = False
+
+
+class FakeClock:
+    """A hardware clock (``now_s``) that can be made to fail (``fail = exc``), like the
+    simulators' virtual clock when its control link is down."""
+
+    def __init__(self):
+        self.fail: Exception | None = None
+
+    def now_s(self) -> float:
+        if self.fail is not None:
+            raise self.fail
+        return time.monotonic()
+
+
+def fake_backup(table=None, supplies=None, *, fail_open: Exception | None = None):
+    """A backup factory over fakes; ``factory.calls`` counts the connections opened, the drivers
+    handed out are in ``factory.made``. ``fail_open``: every open raises it."""
+    def factory():
+        factory.calls += 1
+        if fail_open is not None:
+            raise fail_open
+        t = table if table is not None else FakeTable()
+        s = supplies if supplies is not None else {"supply1": FakeSupply()}
+        t.open()
+        for sup in s.values():
+            sup.open()
+        factory.made.append((t, s))
+        return t, s
+    factory.calls = 0
+    factory.made = []
+    return factory

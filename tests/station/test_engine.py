@@ -207,12 +207,30 @@ def test_ctrl_c_during_an_always_step_does_not_cut_it_short(rig, earlier_abort):
 
 
 def test_teardown_timeout(rig):
+    """A hung teardown is interrupted (no abandoned thread keeps calling drivers next to the
+    later steps), the safe state is driven, and the step and run are ERROR, not PASS."""
     eng = rig.make(teardown_s=0.2)
+    calls = []
+
+    def hung_teardown(ctx):
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 3:
+            calls.append(rig.supply.read(1))      # a driver call, again and again
+            time.sleep(0.01)
+
     t0 = time.monotonic()
-    out = eng.run([Step("s", lambda c: None, teardown=lambda c: time.sleep(3))])
+    out = eng.run([Step("heat", heat), Step("s", lambda c: None, teardown=hung_teardown),
+                   Step("next", lambda c: None)])
     assert time.monotonic() - t0 < 2
-    assert out is Outcome.PASS
-    assert "teardown_error" in eng.record.steps[0].data
+    assert out is Outcome.ERROR
+    s = eng.record.step("s")
+    assert s.outcome is Outcome.ERROR and "teardown" in s.message
+    assert "teardown_error" in s.data
+    assert eng.record.step("next").outcome is Outcome.SKIPPED
+    assert_safe(rig)
+    n = len(calls)
+    time.sleep(0.3)
+    assert len(calls) == n, "the abandoned teardown still calls the drivers"
 
 
 def test_exception_in_step_is_error_with_safe_state(rig):
