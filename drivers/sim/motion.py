@@ -63,8 +63,8 @@ class Axis:
     rng: object
     segments: list[_Segment] = field(default_factory=list)
     rest_deg: float = 0.0            # position when no profile runs
-    end_t: float = 0.0               # profile end (virtual s)
-    settle_until: float = 0.0
+    end_t_s: float = 0.0               # profile end (virtual s)
+    settle_until_s: float = 0.0
     offset_deg: float = 0.0          # true - encoder, redrawn at every move (repeatability)
     homed: bool = False
     homing: bool = False
@@ -78,8 +78,8 @@ class Axis:
     # -- evaluation ------------------------------------------------------------------------------
     def update(self, t: float) -> None:
         """Finish a profile that has ended by time ``t`` (latch its fault, complete homing)."""
-        if self.segments and t >= self.end_t:
-            self.rest_deg, _ = self.segments[-1].at(self.end_t)
+        if self.segments and t >= self.end_t_s:
+            self.rest_deg, _ = self.segments[-1].at(self.end_t_s)
             self.segments = []
             if self._pending_fault is not None:
                 self.faults |= self._pending_fault[1]
@@ -116,19 +116,19 @@ class Axis:
         return bool(self.segments)
 
     def in_position(self, t: float) -> bool:
-        return self.homed and not self.moving(t) and t >= self.settle_until and not self.faults
+        return self.homed and not self.moving(t) and t >= self.settle_until_s and not self.faults
 
-    def busy_until(self) -> float:
+    def busy_until_s(self) -> float:
         """Virtual time when the axis will be settled (or stopped by a fault)."""
-        return max(self.end_t, self.settle_until) if self.segments else self.settle_until
+        return max(self.end_t_s, self.settle_until_s) if self.segments else self.settle_until_s
 
     # -- commands --------------------------------------------------------------------------------
     def start_move(self, t: float, target_deg: float, *, homing: bool = False) -> None:
         p0 = self.pos_at(t)
         if self.segments:          # retarget from a running profile: stop first, then go
             self.stop(t)
-            self.update(self.end_t)
-            t = self.end_t
+            self.update(self.end_t_s)
+            t = self.end_t_s
             p0 = self.rest_deg
         segs = _trapezoid(t, p0, target_deg, self.cfg.speed_max_dps, self.cfg.accel_max_dps2)
         self.homing = homing
@@ -143,8 +143,8 @@ class Axis:
             end = t_cut
             self._pending_fault = (t_cut, bit)
         self.segments = segs
-        self.end_t = end
-        self.settle_until = end + (0.0 if cut is not None else self.cfg.settle_s)
+        self.end_t_s = end
+        self.settle_until_s = end + (0.0 if cut is not None else self.cfg.settle_s)
         if not segs:
             self.update(t)
         if not segs and cut is None and homing:
@@ -203,8 +203,8 @@ class Axis:
         a = self.cfg.accel_max_dps2
         dt = abs(v) / a
         self.segments = [_Segment(t, p, v, -math.copysign(a, v) if v else 0.0, dt)] if dt > 0 else []
-        self.end_t = t + dt
-        self.settle_until = self.end_t
+        self.end_t_s = t + dt
+        self.settle_until_s = self.end_t_s
         self.homing = False
         self._pending_fault = None
         if not self.segments:

@@ -91,8 +91,8 @@ class World:
         settling) completes now in virtual time: the clock jumps to its end. Returns now_s()."""
         with self.lock:
             if self.clock.instant:
-                busy = [a.busy_until() for a in self.axes.values()
-                        if a.moving(self.clock.now_s()) or a.settle_until > self.clock.now_s()]
+                busy = [a.busy_until_s() for a in self.axes.values()
+                        if a.moving(self.clock.now_s()) or a.settle_until_s > self.clock.now_s()]
                 if busy:
                     self.clock.advance_to(max(busy))
             return self.clock.now_s()
@@ -185,7 +185,7 @@ class World:
                 ax = self.axes[spec.axis]
                 ax.armed.add(spec.kind)
                 if ax.moving(t):   # apply to the running move: restart it from here with the cut
-                    target = ax.segments[-1].at(ax.end_t)[0]
+                    target = ax.segments[-1].at(ax.end_t_s)[0]
                     ax.start_move(t, target, homing=ax.homing)
             elif spec.kind in {"ovp_trip", "ocp_trip"}:
                 self.heaters.inject_trip(t, spec.channel, spec.kind.split("_")[0])

@@ -29,13 +29,13 @@ def test_trapezoid_and_triangle_profiles():
     ax.homed = True
     ax.rest_deg = 0.0
     ax.start_move(0.0, 30.0)                 # 0.5 s accel, 2.5 s cruise, 0.5 s decel
-    assert ax.end_t == pytest.approx(3.5)
+    assert ax.end_t_s == pytest.approx(3.5)
     assert ax.pos_at(0.5) == pytest.approx(2.5) and ax.velocity_at(1.0) == pytest.approx(10.0)
     assert ax.moving(3.4) and not ax.moving(3.5)
     assert not ax.in_position(3.7) and ax.in_position(4.0)
     assert ax.encoder_deg(4.0) == pytest.approx(30.0)
     ax.start_move(10.0, 31.0)                # 1 deg: triangle, 2*sqrt(1/20) s
-    assert ax.end_t - 10.0 == pytest.approx(2 * math.sqrt(1 / 20))
+    assert ax.end_t_s - 10.0 == pytest.approx(2 * math.sqrt(1 / 20))
 
 
 def test_repeatability_bounded_and_seeded():
