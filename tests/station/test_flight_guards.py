@@ -1,0 +1,255 @@
+"""What stands between a wrong or untraceable coefficient set and a flight unit (review A6-A9),
+against the real simulators over the wire (table over Modbus TCP, SCPI supply, sensors over
+slcan/ISO-TP/UDS running the firmware library; the small plan of tests/station/simcfg.py).
+
+* the calibrate sequence stores a coefficient set (uploadable) only after converged + fit MRE +
+  every parameter limit PASS; it verifies the staged block on the host before the commit;
+* ``--sequence upload --result RUN`` refuses a result from a run that did not PASS, whose stored
+  text no longer matches its recorded sha256, or outside the config's parameter limits;
+* a verification FAIL after the commit says loudly that the unit holds the failed block;
+* the unit's block carries a run id that maps back to exactly one run (never a silent cut);
+* EOL compares the block's image size with the sensor's."""
+import sqlite3
+from types import SimpleNamespace
+
+import pytest
+
+from drivers.interfaces import ParameterState, StoreStatus
+from drivers.sim.control import ControlClient
+from drivers.sim.launcher import start_simulators
+from drivers.sensor_can import CanSensor
+from host import paramblock
+from host.calibration.models import ScaramuzzaModel
+from host.station.engine import Engine, StepContext, StepFailed
+from host.station.record import Outcome, StepRecord, load_record, now_iso
+from host.station.runner import Station
+from host.station.store import Store, new_run_id
+from sequences.eol import step_read_block
+from sequences.upload import BLOCK_RUN_ID_CHARS, block_run_id, full_run_id
+from tests.station.simcfg import small_config
+from tests.station.simrig import TriggerLog, assert_sim_safe
+
+pytestmark = pytest.mark.timeout(120)
+UNIT1, UNIT2, UNIT3 = "IRHS-T-0001", "IRHS-T-0002", "IRHS-T-0003"
+
+
+# ------------------------------------------------------------------------- block run id (A9)
+def test_block_run_id_fits_is_unique_and_never_a_cut():
+    short = "20261212T081743Z-SN1-2b50"
+    assert block_run_id(short) == short                    # fits: stored as it is
+    a = "20261212T081743Z-IRHS-SIM-0001-2b50"               # 35 characters, as new_run_id makes
+    b = "20261212T081743Z-IRHS-SIM-0001-2b51"               # the same second, another suffix
+    c = "20261212T081743Z-IRHS-SIM-0001-LONGSER-2b50"
+    ids = [block_run_id(x) for x in (a, b, c)]
+    assert all(len(x) <= BLOCK_RUN_ID_CHARS and x.isascii() for x in ids)
+    assert len(set(ids)) == 3                               # a cut to 32 made a and b equal
+    assert a[:32] == b[:32] and ids[0] != a[:32]
+    assert all(x.startswith("20261212T081743Z#") for x in ids)
+    assert block_run_id(a) == ids[0]                        # deterministic
+    assert len(new_run_id("IRHS-T-0001")) > BLOCK_RUN_ID_CHARS   # the case is real
+
+
+def test_full_run_id_finds_the_one_run(tmp_path):
+    s = Store(tmp_path / "db.sqlite")
+    try:
+        assert full_run_id(s, UNIT1, block_run_id("x" * 40)) is None
+    finally:
+        s.close()
+    assert full_run_id(None, UNIT1, "x") is None
+
+
+# ------------------------------------------------------------------------------ fixtures
+@pytest.fixture(scope="module")
+def sims(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("sim")
+    loaded, _ = small_config(tmp)
+    with start_simulators(loaded.config.simulator) as sim:
+        sim.tmp = tmp
+        yield sim
+
+
+@pytest.fixture
+def station(sims, tmp_path):
+    sims.control.call("reset")
+
+    def make(runs=None, **updates):
+        loaded, _ = small_config(sims.tmp, **updates)
+        st = Station(loaded, runs_dir=str(runs or tmp_path / "runs"), events=TriggerLog(),
+                     sim_endpoints={"endpoints": sims.endpoints, "control": sims.control_endpoint})
+        st.log = st.events
+        return st
+    return make
+
+
+def _run(st, serial, sequence="calibrate", state=None):
+    with st:
+        _, recs = st.run_batch(sequence, [serial], operator="tester", state=state)
+    return recs[0]
+
+
+def _unit(st, serial):
+    """(parameter state, active block or None) of a unit, read over CAN."""
+    with st:
+        st.mount_unit(serial)
+        ps = st.hw.sensor.parameter_state()
+        blk = bytes(st.hw.sensor.read_active_block()) if ps.status is StoreStatus.VALID else None
+    return ps, blk
+
+
+def _db(st):
+    return Store(st.db_path)
+
+
+# ------------------------------------------------------------------------------ A6 + A9
+def test_pass_run_traceable_block_and_upload_refusals(station, sims, tmp_path):
+    st = station()
+    rec = _run(st, UNIT1)
+    assert rec.outcome is Outcome.PASS, rec.failure
+    assert rec.step("parameter_limits").data["coefficient_set_stored"] is True
+    names = {m.name for m in rec.step("parameter_limits").measurements}
+    assert {"param.a2", "param.a3", "param.a4"} <= names            # A7: every coefficient
+    assert rec.measurement("upload.precommit_mre_px").outcome is Outcome.PASS
+    _, active = _unit(st, UNIT1)
+    meta = paramblock.decode(active).meta
+    assert len(rec.run_id) > 32 and meta.run_id == block_run_id(rec.run_id)
+    assert rec.step("upload").data["block_run_id"] == meta.run_id
+    s = _db(st)
+    try:
+        assert full_run_id(s, UNIT1, meta.run_id) == rec.run_id
+        good = s.coefficient_set(rec.run_id)["result_json"]
+    finally:
+        s.close()
+
+    # the stored result altered (one digit of u0): refused, the unit keeps its block
+    db = sqlite3.connect(st.db_path)
+    db.execute("UPDATE coefficient_sets SET result_json=? WHERE run_id=?",
+               (good.replace('"u0": 1', '"u0": 2', 1), rec.run_id))
+    db.commit()
+    up = _run(station(runs=st.runs_dir), UNIT1, "upload", state={"result_run_id": rec.run_id})
+    assert up.outcome is Outcome.FAIL and up.failure.measurement == "result_sha256_match"
+    assert up.step("upload").outcome is Outcome.SKIPPED
+    assert _unit(st, UNIT1)[1] == active
+    db.execute("UPDATE coefficient_sets SET result_json=? WHERE run_id=?", (good, rec.run_id))
+    db.commit()
+    db.close()
+
+    # limits tightened since the calibration: this config refuses the result
+    tight = {"limits": {"parameters": {"u0": {"units": "px", "low": 170, "high": 171}}}}
+    up = _run(station(runs=st.runs_dir, **tight), UNIT1, "upload",
+              state={"result_run_id": rec.run_id})
+    assert up.outcome is Outcome.FAIL and up.failure.measurement == "param.u0"
+    assert _unit(st, UNIT1)[1] == active
+
+    # untouched and within limits: uploaded, the block traceable to the upload run
+    up = _run(station(runs=st.runs_dir), UNIT1, "upload", state={"result_run_id": rec.run_id})
+    assert up.outcome is Outcome.PASS, up.failure
+    assert up.measurement("result_run_passed").outcome is Outcome.PASS
+    _, now = _unit(st, UNIT1)
+    assert paramblock.decode(now).meta.run_id == block_run_id(up.run_id)
+
+    # EOL reads the block's run id back to the full id of the run that wrote it
+    eol = _run(station(runs=st.runs_dir), UNIT1, "eol")
+    assert eol.outcome is Outcome.PASS, eol.failure
+    assert eol.step("read_block").data["calibrated_by_run_full"] == up.run_id
+    assert_sim_safe(sims.control)
+
+
+def test_parameter_limit_fail_stores_nothing_and_uploads_nothing(station, sims):
+    before = _unit(station(), UNIT2)
+    bad = {"limits": {"parameters": {"a3": {"units": "px^-2", "low": 1.0e-3, "high": 2.0e-3}}}}
+    st = station(**bad)
+    rec = _run(st, UNIT2)
+    assert rec.outcome is Outcome.FAIL and rec.failure.measurement == "param.a3"
+    assert rec.step("parameter_limits").data["coefficient_set_stored"] is False
+    assert rec.step("upload").outcome is Outcome.SKIPPED
+    s = _db(st)
+    try:
+        assert s.coefficient_set(rec.run_id) is None               # not uploadable
+    finally:
+        s.close()
+    up = _run(station(runs=st.runs_dir), UNIT2, "upload", state={"result_run_id": rec.run_id})
+    assert up.outcome is not Outcome.PASS and up.upload is None
+    assert "no stored calibration result" in up.failure.message
+    assert _unit(st, UNIT2) == before
+    assert_sim_safe(sims.control)
+
+
+def test_staged_block_verified_on_the_host_before_commit(station, sims):
+    """A verification limit the fit cannot meet: the staged block is refused on the host, nothing
+    is committed; the coefficient set (its own checks PASSed) is refused by the upload sequence
+    because its run did not PASS."""
+    before = _unit(station(), UNIT3)
+    strict = {"limits": {
+        "n_points": {"units": "count", "low": 20},          # this unit's coarse sweep: 29
+        "verify_mre_px": {"units": "px", "high": 1.0e-6, "marginal_high": 0.5e-6},
+        "verify_angular_rms_arcsec": {"units": "arcsec", "high": 2.0e-3, "marginal_high": 1.0e-3}}}
+    st = station(**strict)
+    rec = _run(st, UNIT3)
+    assert rec.outcome is Outcome.FAIL, rec.failure
+    assert rec.failure.step == "upload" and rec.failure.measurement == "upload.precommit_mre_px"
+    assert "not committed" in rec.failure.message
+    assert rec.step("upload").data["active_block_after_failure"] in ("old", "none")
+    assert _unit(st, UNIT3) == before                               # nothing committed
+    up = _run(station(runs=st.runs_dir), UNIT3, "upload", state={"result_run_id": rec.run_id})
+    assert up.outcome is Outcome.FAIL and up.failure.measurement == "result_run_passed"
+    assert "ended FAIL" in up.failure.message
+    assert _unit(st, UNIT3) == before
+    assert_sim_safe(sims.control)
+
+
+def test_verify_fail_after_commit_says_the_unit_holds_the_failed_block(station, sims,
+                                                                       monkeypatch):
+    """The unit's own reprojection (world2cam over the wire) comes back 0.5 px off, as a firmware
+    defect would: the committed block is active on the unit and the record says so loudly."""
+    real = CanSensor.world2cam
+    monkeypatch.setattr(CanSensor, "world2cam", lambda self, xyz: real(self, xyz) + 0.5)
+    st = station()
+    rec = _run(st, UNIT2)
+    assert rec.outcome is Outcome.FAIL and rec.failure.step == "verify"
+    assert rec.failure.measurement == "verify_mre_px"
+    assert "UNIT HOLDS A BLOCK THAT FAILED VERIFICATION" in rec.failure.message
+    assert rec.summary["active_block_failed_verification"] is True
+    assert load_record(st.runs_dir / rec.run_id).summary["active_block_failed_verification"]
+    errs = [m for k, m, d in st.log.seen if k == "error" and "FAILED verification" in m]
+    assert errs and UNIT2 in errs[0] and "do not ship" in errs[0]
+    _, active = _unit(st, UNIT2)
+    assert active == (st.runs_dir / rec.run_id / "block.bin").read_bytes()   # it IS active
+    assert_sim_safe(sims.control)
+
+
+# ------------------------------------------------------------------------------------- A8
+class _BlockSensor:
+    """A unit whose store holds ``block`` (bytes made by paramblock.pack, unchecked)."""
+
+    def __init__(self, block):
+        self.block = block
+
+    def parameter_state(self):
+        return ParameterState(StoreStatus.VALID, "A", 1, paramblock.decode(self.block).crc32)
+
+    def read_active_block(self):
+        return self.block
+
+
+def _read_block_ctx(cfg, block):
+    rec = SimpleNamespace(dut_id=UNIT1)
+    eng = Engine(cfg, rec, None, hw=SimpleNamespace(sensor=_BlockSensor(block)))
+    return StepContext(eng, StepRecord(name="read_block", outcome=Outcome.PASS,
+                                       start_time=now_iso()), {})
+
+
+@pytest.mark.parametrize("size,ok", [((384, 288), True), ((320, 240), False)])
+def test_eol_checks_the_block_image_size_against_the_sensor(tmp_path, size, ok):
+    cfg = small_config(tmp_path)[0].config                      # a 384 x 288 sensor
+    model = ScaramuzzaModel(160.0, 120.0, 1.0, 0.0, (136.9, -0.0027, 2.43e-6, -1.98e-8),
+                            width=size[0], height=size[1])
+    meta = paramblock.CalibrationMeta(1, "ST", "R", 0.1, "1")
+    ctx = _read_block_ctx(cfg, paramblock.pack(UNIT1, model, meta))
+    if ok:
+        step_read_block(ctx)
+        assert ctx.state["unit_model"].width == 384
+    else:
+        with pytest.raises(StepFailed, match="image size is not the sensor's 384x288"):
+            step_read_block(ctx)
+    m = {x.name: x for x in ctx.step.measurements}["unit_block_valid"]
+    assert (m.outcome is Outcome.PASS) == ok
