@@ -386,13 +386,19 @@ def _write_residuals(ctx, obs, res):
 
 def check_parameter_limits(ctx, model, std: dict | None = None) -> bool:
     """Measure every ``limits.parameters`` entry on ``model`` (``param.<name>``); True if all
-    PASS. A limit the model has no parameter for FAILs (the config check at load refuses that
-    for the configured order; a stored result of another order can still meet it here)."""
+    PASS. A limit the model has no parameter for, or a parameter without a limit, FAILs the step
+    (the config check at load refuses both for the configured order; a stored result of another
+    order can still meet them here)."""
     from host.station.record import Outcome
 
     names = model.param_names
     vals = dict(zip(names, model.params))
     std = std or {}
+    unlimited = [n for n in names if n not in ctx.cfg.limits.parameters]
+    if unlimited:
+        ctx.fail(f"no limits.parameters entry for {', '.join(unlimited)} (the order-{model.order} "
+                 f"model's parameters: {', '.join(names)}): not judged, not uploadable",
+                 f"param.{unlimited[0]}")
     ok = True
     for name, lim in ctx.cfg.limits.parameters.items():
         if name not in vals:

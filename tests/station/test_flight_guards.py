@@ -253,3 +253,17 @@ def test_eol_checks_the_block_image_size_against_the_sensor(tmp_path, size, ok):
             step_read_block(ctx)
     m = {x.name: x for x in ctx.step.measurements}["unit_block_valid"]
     assert (m.outcome is Outcome.PASS) == ok
+
+
+@pytest.mark.parametrize("a,words", [((136.9, -0.0027, 2.43e-6, -1.98e-8, 1e-11),
+                                      "no limits.parameters entry for a5"),
+                                     ((136.9, -0.0027, 2.43e-6), "'a4', which the model does not")])
+def test_a_result_of_another_order_is_not_judged_uploadable(tmp_path, a, words):
+    """A stored result whose model order differs from the config's: a parameter without a limit
+    (a5) or a limit without a parameter (a4) FAILs the check, it is never silently skipped."""
+    from sequences.calibrate import check_parameter_limits
+
+    cfg = small_config(tmp_path)[0].config                      # order 4, a0..a4 limited
+    ctx = _read_block_ctx(cfg, None)
+    with pytest.raises(StepFailed, match=words):
+        check_parameter_limits(ctx, ScaramuzzaModel(193.0, 146.0, 1.0, 0.0, a))
