@@ -15,19 +15,16 @@ from types import SimpleNamespace
 import pytest
 
 from drivers.interfaces import ParameterState, StoreStatus
-from drivers.sim.control import ControlClient
-from drivers.sim.launcher import start_simulators
 from drivers.sensor_can import CanSensor
 from host import paramblock
 from host.calibration.models import ScaramuzzaModel
 from host.station.engine import Engine, StepContext, StepFailed
 from host.station.record import Outcome, StepRecord, load_record, now_iso
-from host.station.runner import Station
 from host.station.store import Store, new_run_id
 from sequences.eol import step_read_block
 from sequences.upload import BLOCK_RUN_ID_CHARS, block_run_id, full_run_id
 from tests.station.simcfg import small_config
-from tests.station.simrig import TriggerLog, assert_sim_safe
+from tests.station.simrig import assert_sim_safe
 
 pytestmark = pytest.mark.timeout(120)
 UNIT1, UNIT2, UNIT3 = "IRHS-T-0001", "IRHS-T-0002", "IRHS-T-0003"
@@ -59,32 +56,8 @@ def test_full_run_id_finds_the_one_run(tmp_path):
 
 
 # ------------------------------------------------------------------------------ fixtures
-@pytest.fixture(scope="module")
-def sims(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("sim")
-    loaded, _ = small_config(tmp)
-    with start_simulators(loaded.config.simulator) as sim:
-        sim.tmp = tmp
-        yield sim
-
-
-@pytest.fixture
-def station(sims, tmp_path):
-    sims.control.call("reset")
-
-    def make(runs=None, **updates):
-        loaded, _ = small_config(sims.tmp, **updates)
-        st = Station(loaded, runs_dir=str(runs or tmp_path / "runs"), events=TriggerLog(),
-                     sim_endpoints={"endpoints": sims.endpoints, "control": sims.control_endpoint})
-        st.log = st.events
-        return st
-    return make
-
-
-def _run(st, serial, sequence="calibrate", state=None):
-    with st:
-        _, recs = st.run_batch(sequence, [serial], operator="tester", state=state)
-    return recs[0]
+# the simulators (this module's own, module-scoped) and the station maker of the sequence tests
+from tests.station.test_sequences_sim import _run, sims, station  # noqa: E402,F401
 
 
 def _unit(st, serial):
