@@ -1,8 +1,16 @@
 """The ``calibrate`` sequence: identify -> safe state -> home -> heaters on (OVP/OCP first) ->
 thermal stability -> pose sweep (survey full frames, then windows around predicted spots, capture
 and detection overlapped with the next move, reference pose re-visits for target drift) ->
-heaters off -> three-step calibration -> parameter limits -> upload (unlock, write, read back byte
-for byte, commit) -> verification by the unit on held-out poses -> verdict.
+heaters off -> three-step calibration -> parameter limits (only a result that converged, meets
+``limits.fit_mre_px`` and every ``limits.parameters`` entry is stored as an uploadable coefficient
+set) -> upload (unlock, write, read back byte for byte, the read-back staged block reprojects the
+held-out poses on the host within ``limits.verify_mre_px``, commit) -> verification by the unit on
+held-out poses (with its ACTIVE block: the unit cannot reproject with a staged one) -> verdict.
+
+A verification FAIL after the commit leaves the failed block ACTIVE on the unit: the run FAILs with
+"UNIT HOLDS A BLOCK THAT FAILED VERIFICATION", ``summary.active_block_failed_verification`` is set
+and an error event names the unit. The operator must not ship the unit: re-run calibrate (a PASS
+commits a new block) or quarantine it; the failed run's result is refused by the upload sequence.
 
 The heaters are switched off as soon as the last frame is captured (the fit, upload and
 verification need no heat): the least heater on-time, and the fit cannot be affected.
