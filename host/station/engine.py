@@ -454,9 +454,12 @@ class Engine:
             try:
                 self.store.save_run(self.record, self.run_dir.path if self.run_dir else "")
             except Exception as exc:  # noqa: BLE001 - the run directory still has everything
-                if self.events is not None and self.events.terminal is not None:
-                    print(f"warning: results database write failed: {exc}",
-                          file=self.events.terminal)
+                if getattr(self.events, "terminal", None) is not None:
+                    try:
+                        print(f"warning: results database write failed: {exc}",
+                              file=self.events.terminal)
+                    except (OSError, ValueError):
+                        pass
 
 
 def new_record(*, run_id: str, serial: str, station_id: str, sequence: str, operator: str,

@@ -188,6 +188,10 @@ class SafetyController:
                 # drop it (reopened at the next trip) and try the primary connection too
                 self._drop_backup()
                 more = self._drive_safe(None)
+                if not more:
+                    self._emit("warning", "backup safety connection failed ("
+                               + "; ".join(problems) + "): dropped, the primary one reached the "
+                               "safe state", problems=problems)
                 problems = ([] if not more else [f"backup: {p}" for p in problems]
                             + [f"primary: {p}" for p in more])
             elif problems and not use_backup and self._backup_factory is not None:
