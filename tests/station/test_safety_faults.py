@@ -300,3 +300,20 @@ def test_teardown_that_raises_is_error_and_not_retried(rig, loaded):
     assert s.outcome is Outcome.ERROR and s.attempts == 1 and "teardown" in s.message
     assert eng.record.step("next").outcome is Outcome.SKIPPED
     assert not any(rig.supply.on.values())
+
+
+def test_backup_that_opens_too_late_is_closed_not_leaked(controllers):
+    table, sup = FakeTable(), FakeSupply()
+    late = {"supply1": FakeSupply()}
+    inner = fake_backup(supplies=late)
+
+    def slow_factory():
+        time.sleep(0.4)                    # longer than the action timeout below
+        return inner()
+
+    s = controllers(table, {"supply1": sup}, backup=slow_factory, action_timeout_s=0.1)
+    heat(sup, s)
+    assert s.safe_state("w", use_backup=True) == []     # the primary did it
+    assert s._backup is None
+    assert wait_until(lambda: inner.calls == 1)
+    assert wait_until(lambda: not late["supply1"].is_open), "late backup connection leaked"
