@@ -297,8 +297,9 @@ class SafetyController:
         while not self._stop.wait(self.period_s):
             try:
                 self._watch_once()
-            except Exception:  # noqa: BLE001 - the watchdog must outlive any one failure
-                self.watchdog_errors += 1
+            except Exception as exc:  # noqa: BLE001 - the watchdog must outlive any one failure
+                self.watchdog_errors += 1      # (a trip still pending is retried next period)
+                self._emit("warning", f"watchdog: {type(exc).__name__}: {exc}")
 
     def _watch_once(self) -> None:
         reason, exc = self._check()

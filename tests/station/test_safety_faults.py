@@ -317,3 +317,32 @@ def test_backup_that_opens_too_late_is_closed_not_leaked(controllers):
     assert s._backup is None
     assert wait_until(lambda: inner.calls == 1)
     assert wait_until(lambda: not late["supply1"].is_open), "late backup connection leaked"
+
+
+class _FlakyChannelsSupply(FakeSupply):
+    """``channels`` raises the first ``n`` times the watchdog thread itself reads it after
+    ``arm()`` (a driver bug inside the safe state, outside any helper thread)."""
+
+    def __init__(self):
+        super().__init__()
+        self.n = 0
+
+    def arm(self, n):
+        self.n = n
+
+    @property
+    def channels(self):
+        if self.n > 0 and threading.current_thread().name == "safety-watchdog":
+            self.n -= 1
+            raise RuntimeError("driver bug")
+        return (1, 2, 3)
+
+
+def test_watchdog_keeps_running_when_a_safe_state_attempt_raises(controllers):
+    table, sup = FakeTable(), _FlakyChannelsSupply()
+    s = controllers(table, {"supply1": sup}, heartbeat_timeout_s=0.2).start()
+    heat(sup, s)
+    sup.arm(1)
+    assert wait_until(lambda: s.history and s.history[-1]["problems"] == []), s.history
+    assert not any(sup.on.values())
+    assert s.watchdog_errors == 1 and s._thread.is_alive()
