@@ -106,6 +106,7 @@ class SafetyController:
         self._on_since_host: float | None = None
         self._on_since_clock: float | None = None
         self._clock_warned = False
+        self._last_clock_read: tuple[float, float] | None = None   # (on-time s, host time)
         self._last_heartbeat = time.monotonic()
         self._deadline: tuple[str, float, float] | None = None   # (step, timeout_s, t_end)
         self._thread: threading.Thread | None = None
@@ -153,10 +154,16 @@ class SafetyController:
             return 0.0
         if clock0 is not None:
             try:
-                return self._on_clock() - clock0
+                on_s = self._on_clock() - clock0
+                self._last_clock_read = (on_s, time.monotonic())
+                return on_s
             except Exception as exc:  # noqa: BLE001 - the clock's link is down: host time
                 self._clock_fallback(exc)
-        return time.monotonic() - host0
+        now = time.monotonic()
+        last = self._last_clock_read
+        # never less than the last on-time the clock gave (a simulated clock runs faster)
+        since_last = last[0] + (now - last[1]) if last is not None else 0.0
+        return max(now - host0, since_last)
 
     def _clock_fallback(self, exc: Exception) -> None:
         if not self._clock_warned:
@@ -204,7 +211,7 @@ class SafetyController:
                     if more:
                         self._drop_backup()
             if not problems:
-                self._on_since_host = self._on_since_clock = None
+                self._on_since_host = self._on_since_clock = self._last_clock_read = None
                 self._clock_warned = False
             self.history.append({"reason": reason, "problems": problems, "t": time.monotonic()})
             self._emit("safe_state", f"safe state ({reason}): "

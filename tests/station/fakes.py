@@ -153,11 +153,12 @@ class FakeClock:
 
     def __init__(self):
         self.fail: Exception | None = None
+        self.t: float | None = None        # set: the clock reads this (a virtual time)
 
     def now_s(self) -> float:
         if self.fail is not None:
             raise self.fail
-        return time.monotonic()
+        return time.monotonic() if self.t is None else self.t
 
 
 def fake_backup(table=None, supplies=None, *, fail_open: Exception | None = None):

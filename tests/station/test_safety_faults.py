@@ -346,3 +346,16 @@ def test_watchdog_keeps_running_when_a_safe_state_attempt_raises(controllers):
     assert wait_until(lambda: s.history and s.history[-1]["problems"] == []), s.history
     assert not any(sup.on.values())
     assert s.watchdog_errors == 1 and s._thread.is_alive()
+
+
+def test_on_time_fallback_continues_from_the_last_clock_reading(controllers):
+    """A simulated clock runs faster than the host's: when it fails, the on-time goes on from
+    its last reading instead of dropping back to the (shorter) host time."""
+    clock = FakeClock()
+    clock.t = 0.0
+    s = controllers(FakeTable(), {"supply1": FakeSupply()}, on_time_clock=clock.now_s)
+    s.heaters_on()
+    clock.t = 1000.0                       # 1000 virtual seconds in no host time
+    assert s.heater_on_time_s() == pytest.approx(1000.0)
+    clock.fail = CommsError("control link down")
+    assert s.heater_on_time_s() >= 1000.0
