@@ -110,14 +110,30 @@ def test_bounds_at_the_limit_still_load():
     assert cfg.thermal.max_heater_on_time_s == 43200 and cfg.safety.teardown_timeout_s == 120
 
 
+def _run_args(path) -> list[str]:
+    return ["run", "--config", str(path), "--sequence", "calibrate", "--serial", "SN1",
+            "--operator", "me"]
+
+
 @pytest.mark.parametrize("kind", sorted(CASES))
-def test_irhs_run_exits_2_with_one_line(tmp_path, kind):
+def test_irhs_run_exits_2_with_one_line(tmp_path, capsys, kind):
+    """The CLI entry point (``host.cli.main``, in this process): exit 2, one line on stderr."""
+    from host.cli import main
+
     text, key, value, _ = CASES[kind]
     p = tmp_path / "bad.yaml"
     p.write_text(text)
-    r = subprocess.run([sys.executable, "-m", "host.cli", "run", "--config", str(p),
-                        "--sequence", "calibrate", "--serial", "SN1", "--operator", "me"],
-                       capture_output=True, text=True, timeout=60)
+    assert main(_run_args(p)) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and err.startswith("irhs run: error: "), err
+    assert str(p) in err and key in err and value in err, err
+
+
+@pytest.mark.parametrize("kind", ["step_name_typo", "pose_plan_beyond_table_z"])
+def test_irhs_run_process_exits_2_without_traceback(tmp_path, kind):
+    p = tmp_path / "bad.yaml"
+    p.write_text(CASES[kind][0])
+    r = subprocess.run([sys.executable, "-m", "host.cli", *_run_args(p)], capture_output=True,
+                       text=True, timeout=60)
     assert r.returncode == 2, r.stderr
-    assert "Traceback" not in r.stderr
-    assert str(p) in r.stderr and key in r.stderr and value in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and str(p) in r.stderr and CASES[kind][1] in r.stderr
