@@ -27,7 +27,7 @@ from tests.station.simcfg import small_config
 from tests.station.simrig import assert_sim_safe
 
 pytestmark = pytest.mark.timeout(120)
-UNIT1, UNIT2, UNIT3 = "IRHS-T-0001", "IRHS-T-0002", "IRHS-T-0003"
+UNIT1, UNIT2 = "IRHS-T-0001", "IRHS-T-0002"
 
 
 # ------------------------------------------------------------------------- block run id (A9)
@@ -151,22 +151,21 @@ def test_staged_block_verified_on_the_host_before_commit(station, sims):
     """A verification limit the fit cannot meet: the staged block is refused on the host, nothing
     is committed; the coefficient set (its own checks PASSed) is refused by the upload sequence
     because its run did not PASS."""
-    before = _unit(station(), UNIT3)
+    before = _unit(station(), UNIT2)
     strict = {"limits": {
-        "n_points": {"units": "count", "low": 20},          # this unit's coarse sweep: 29
         "verify_mre_px": {"units": "px", "high": 1.0e-6, "marginal_high": 0.5e-6},
         "verify_angular_rms_arcsec": {"units": "arcsec", "high": 2.0e-3, "marginal_high": 1.0e-3}}}
     st = station(**strict)
-    rec = _run(st, UNIT3)
+    rec = _run(st, UNIT2)
     assert rec.outcome is Outcome.FAIL, rec.failure
     assert rec.failure.step == "upload" and rec.failure.measurement == "upload.precommit_mre_px"
     assert "not committed" in rec.failure.message
     assert rec.step("upload").data["active_block_after_failure"] in ("old", "none")
-    assert _unit(st, UNIT3) == before                               # nothing committed
-    up = _run(station(runs=st.runs_dir), UNIT3, "upload", state={"result_run_id": rec.run_id})
+    assert _unit(st, UNIT2) == before                               # nothing committed
+    up = _run(station(runs=st.runs_dir), UNIT2, "upload", state={"result_run_id": rec.run_id})
     assert up.outcome is Outcome.FAIL and up.failure.measurement == "result_run_passed"
     assert "ended FAIL" in up.failure.message
-    assert _unit(st, UNIT3) == before
+    assert _unit(st, UNIT2) == before
     assert_sim_safe(sims.control)
 
 
