@@ -206,6 +206,10 @@ class EstimatorSection(_Model):
 
     order: int = Field(4, ge=2, le=8)
     offset_form: Literal["printed", "correct"] = "printed"
+    #: how the table's rotations compose (docs/CONVENTIONS.md "Table axis order"): "physical" for
+    #: the paper's table (outer X axis carrying the inner Z axis with the camera), "printed" for
+    #: Eq. 4 exactly as printed. A wrong order does not fit: the fit MRE fails its limit.
+    axis_order: Literal["printed", "physical"] = "physical"
     b_z_d1: float = Field(10.0, gt=0)
     loss: Literal["linear", "huber", "soft_l1", "cauchy", "arctan"] = "linear"
     f_scale_px: float = Field(1.0, gt=0)
@@ -218,6 +222,7 @@ class EstimatorSection(_Model):
         from host.calibration.estimator import CalibrationOptions
 
         return CalibrationOptions(order=self.order, offset_form=self.offset_form,
+                                  axis_order=self.axis_order,
                                   fixed_z1=self.b_z_d1,
                                   robust_loss=None if self.loss == "linear" else self.loss,
                                   robust_scale_px=self.f_scale_px, outlier_sigma=self.outlier_sigma,
@@ -582,16 +587,23 @@ def _check_names(cfg: StationConfig, path: Path, data) -> None:
                 ", ".join(missing))
 
 
-def _driver_instance(role: str, dev: DeviceSection):
-    """The configured driver built (not opened) from its settings as written, or None when the
-    settings are completed only at start-up (a simulated device's address) or invalid."""
+def _driver_instance(cfg: StationConfig, role: str, dev: DeviceSection, path: Path, data,
+                     loc: tuple):
+    """The configured driver built (not opened) from its settings (a simulated device's as
+    completed at start-up, see :func:`_sim_placeholder_settings`), or None if it cannot be built
+    (its settings are checked, with their own error, by :func:`_validate_driver_settings`)."""
     from drivers import registry
 
     try:
         cls = registry.driver_class(role, dev.driver)
         model = getattr(cls, "Settings", None) or getattr(cls, "settings_model", None)
-        return cls(model.model_validate(dev.settings)) if model is not None else None
-    except Exception:  # noqa: BLE001 - checked (with its own error) by _validate_driver_settings
+        if model is None:
+            return None
+        settings = dev.settings
+        if dev.sim_device is not None and cfg.simulator is not None:
+            settings = _sim_placeholder_settings(cfg, dev, model, path, data, loc)
+        return cls(model.model_validate(settings))
+    except Exception:  # noqa: BLE001 - see the docstring
         return None
 
 
@@ -599,14 +611,15 @@ def _check_hardware_ranges(cfg: StationConfig, path: Path, data) -> None:
     """Each target's channel must be one of its supply's channels; every pose of the plan (and
     the reference pose) must lie in the table driver's travel range (its
     ``omega_x_range_deg`` / ``omega_z_range_deg`` settings)."""
-    heaters = {h.name: _driver_instance("heater", h) for h in cfg.hardware.heaters}
+    heaters = {h.name: _driver_instance(cfg, "heater", h, path, data, ("hardware", "heaters", i))
+               for i, h in enumerate(cfg.hardware.heaters)}
     for i, t in enumerate(cfg.targets):
         drv = heaters.get(t.supply)
         chans = tuple(drv.channels) if drv is not None else ()
         if chans and t.channel not in chans:
             _refuse(f"supply {t.supply!r} has channels {list(chans)} (1-based)", path, data,
                     ("targets", i, "channel"), t.channel)
-    table = _driver_instance("table", cfg.hardware.table)
+    table = _driver_instance(cfg, "table", cfg.hardware.table, path, data, ("hardware", "table"))
     settings = getattr(table, "settings", None)
     plan = cfg.pose_plan
     for axis, rng, ref in (("omega_x", plan.omega_x, plan.reference.omega_x_deg),

@@ -137,3 +137,26 @@ def test_irhs_run_process_exits_2_without_traceback(tmp_path, kind):
                        text=True, timeout=60)
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr and str(p) in r.stderr and CASES[kind][1] in r.stderr
+
+
+def test_channel_of_a_simulated_rd60xx_supply_comes_from_its_units(tmp_path):
+    """An RD60xx supply's channels are its units; on a simulated station the units list comes
+    from the simulated device (not the file): channel 4 on a three-unit supply is refused."""
+    import yaml
+
+    from tests.station.simcfg import small_config_data
+
+    data = small_config_data(tmp_path)
+    data["simulator"]["devices"][1] = {"kind": "supply_rd60xx", "name": "supply_rd",
+                                       "units": {5: 1, 6: 2, 7: 3}}
+    data["hardware"]["heaters"] = [{"name": "heaters_rd", "driver": "rd60xx",
+                                    "sim_device": "supply_rd", "settings": {}}]
+    for t in data["targets"]:
+        t["supply"] = "heaters_rd"
+    parse_config(yaml.safe_dump(data, sort_keys=False), "rd.yaml")         # channels 1-3: loads
+    data["targets"][1]["channel"] = 4
+    with pytest.raises(ConfigError) as ei:
+        parse_config(yaml.safe_dump(data, sort_keys=False), "rd.yaml")
+    msg = str(ei.value)
+    assert "targets[1].channel" in msg and "value 4" in msg
+    assert "supply 'heaters_rd' has channels [1, 2, 3]" in msg
