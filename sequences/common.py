@@ -28,12 +28,13 @@ def guess_model(cfg) -> RoughModel:
     g = cfg.guess
     cam = EquidistantModel.from_mm(g.u0, g.v0, g.f_mm, g.pitch_um, width=g.width, height=g.height)
     return RoughModel(cam, np.array(g.targets, float), np.array(g.camera_xyz, float),
-                      g.alpha_deg, g.beta_deg, g.phi_deg, cfg.estimator.offset_form, "guess")
+                      g.alpha_deg, g.beta_deg, g.phi_deg, cfg.estimator.offset_form, "guess",
+                      cfg.estimator.axis_order)
 
 
 def model_of_result(intrinsics: ScaramuzzaModel, ex: Extrinsics, source: str) -> RoughModel:
     return RoughModel(intrinsics, np.asarray(ex.targets, float), np.asarray(ex.camera_xyz, float),
-                      ex.alpha_deg, ex.beta_deg, ex.phi_deg, ex.offset_form, source)
+                      ex.alpha_deg, ex.beta_deg, ex.phi_deg, ex.offset_form, source, ex.axis_order)
 
 
 def observations_from_rows(rows) -> Observations:

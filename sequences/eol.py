@@ -76,7 +76,7 @@ def fit_extrinsics(obs, intrinsics, cfg) -> Extrinsics:
 
     def unpack(x):
         tg = np.insert(x[6:], 2, z1).reshape(-1, 3)
-        return Extrinsics(tg, x[3:6], x[0], x[1], x[2], form)
+        return Extrinsics(tg, x[3:6], x[0], x[1], x[2], form, cfg.estimator.axis_order)
 
     def fun(x):
         r = predict_uv(intrinsics, unpack(x), obs) - obs.uv

@@ -48,3 +48,9 @@ steps:
   thermal_stability: {timeout_s: 4000}
   sweep: {timeout_s: 36000}
   upload: {timeout_s: 120, retries: 1}
+
+estimator:
+  # State your table's construction: "physical" = outer X axis carrying the inner Z axis with the
+  # camera (the paper's table, R_P_B = R(Z) R(X)); "printed" = Eq. 4 exactly as printed (R(X) R(Z)).
+  # A wrong order cannot pass: the fit does not converge to a small MRE (docs/CONVENTIONS.md).
+  axis_order: physical

@@ -77,6 +77,9 @@ detection:
 estimator:
   order: 4
   offset_form: printed
+  # the simulated table, like the paper's, has the outer X axis carrying the inner Z axis:
+  # R_P_B = R(Z) R(X) (docs/CONVENTIONS.md, "Table axis order"); it covers the whole field
+  axis_order: physical
   b_z_d1: 10
   loss: linear
 

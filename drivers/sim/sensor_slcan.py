@@ -120,6 +120,9 @@ class SensorSlcanOptions(BaseModel):
     targets: list[list[float]] | None = None
     #: spread of the seeded truth around Table 2 (1 = the default spread, 0 = exactly Table 2)
     spread: float = Field(1.0, ge=0)
+    #: how the simulated table's rotations compose (host.calibration.geometry.AXIS_ORDERS): the
+    #: table simulator models the paper's outer X axis carrying the inner Z axis -> "physical"
+    axis_order: Literal["printed", "physical"] = "physical"
     truth_path: str | None = None
     bitrate: int = Field(1_000_000, gt=0)
     fd: bool = False
@@ -163,11 +166,12 @@ def unit_truth(opt: SensorSlcanOptions):
     if opt.mount is not None:
         m = opt.mount
         ex = Extrinsics(targets, np.asarray(m["camera_xyz"], float), float(m["alpha_deg"]),
-                        float(m["beta_deg"]), float(m["phi_deg"]), m.get("offset_form", e.offset_form))
+                        float(m["beta_deg"]), float(m["phi_deg"]), m.get("offset_form", e.offset_form),
+                        opt.axis_order)
     else:
         ex = Extrinsics(targets, e.camera_xyz + sp * rng.uniform(-0.05, 0.05, 3),
                         e.alpha_deg + sp * rng.uniform(-0.5, 0.5), e.beta_deg + sp * rng.uniform(-0.5, 0.5),
-                        e.phi_deg + sp * rng.uniform(-1.0, 1.0), e.offset_form)
+                        e.phi_deg + sp * rng.uniform(-1.0, 1.0), e.offset_form, opt.axis_order)
     return model, ex
 
 
@@ -182,7 +186,7 @@ def truth_document(serial: str, model, ex) -> dict:
                            "phi_deg": float(ex.phi_deg),
                            "camera_xyz": [float(v) for v in ex.camera_xyz],
                            "targets": np.asarray(ex.targets, float).tolist(),
-                           "offset_form": ex.offset_form}}
+                           "offset_form": ex.offset_form, "axis_order": ex.axis_order}}
 
 
 # ------------------------------------------------------------------------------------------------

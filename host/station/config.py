@@ -206,6 +206,10 @@ class EstimatorSection(_Model):
 
     order: int = Field(4, ge=2, le=8)
     offset_form: Literal["printed", "correct"] = "printed"
+    #: how the table's rotations compose (docs/CONVENTIONS.md "Table axis order"): "physical" for
+    #: the paper's table (outer X axis carrying the inner Z axis with the camera), "printed" for
+    #: Eq. 4 exactly as printed. A wrong order does not fit: the fit MRE fails its limit.
+    axis_order: Literal["printed", "physical"] = "physical"
     b_z_d1: float = Field(10.0, gt=0)
     loss: Literal["linear", "huber", "soft_l1", "cauchy", "arctan"] = "linear"
     f_scale_px: float = Field(1.0, gt=0)
@@ -218,6 +222,7 @@ class EstimatorSection(_Model):
         from host.calibration.estimator import CalibrationOptions
 
         return CalibrationOptions(order=self.order, offset_form=self.offset_form,
+                                  axis_order=self.axis_order,
                                   fixed_z1=self.b_z_d1,
                                   robust_loss=None if self.loss == "linear" else self.loss,
                                   robust_scale_px=self.f_scale_px, outlier_sigma=self.outlier_sigma,

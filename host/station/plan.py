@@ -55,11 +55,13 @@ class RoughModel:
     phi_deg: float
     offset_form: str = "correct"
     source: str = "guess"        # "guess" | "fit@<n points>"
+    axis_order: str = "printed"  # host.calibration.geometry.AXIS_ORDERS
 
     def predict(self, omega_x_deg: float, omega_z_deg: float):
         """(K, 2) predicted pixels and (K,) field angles (deg) of each target at one pose."""
         X = targets_in_camera(self.targets, self.camera_xyz, self.alpha_deg, self.beta_deg,
-                              self.phi_deg, [omega_x_deg], [omega_z_deg], self.offset_form)[0]
+                              self.phi_deg, [omega_x_deg], [omega_z_deg], self.offset_form,
+                              self.axis_order)[0]
         uv, _ = self.camera.project(X)
         return uv, field_angle_deg(X)
 

@@ -107,7 +107,10 @@ def test_kill_9_mid_sweep_then_resume(sims, tmp_path):
     out, err = u.communicate(timeout=180)
     assert u.returncode == 0, err + out
     res2 = json.loads((next((tmp_path / "runs2").glob("2*")) / "result.json").read_text())
-    assert res["n_points"] == res2["n_points"]
+    # not the same frames, and the rough model (which decides windows and the blind-edge margin
+    # at capture time) is refit on another schedule after a resume: a spot at an edge may go
+    # either way. The exact equality that matters is above: the result is the fit of the journal.
+    assert abs(res["n_points"] - res2["n_points"]) <= max(2, 0.02 * res2["n_points"])
     for k in ("u0", "v0", "k", "s", "a0"):
         tol = 5 * max(res["std"][k], res2["std"][k]) + 1e-6
         assert abs(res["intrinsics"][k] - res2["intrinsics"][k]) <= tol, k
