@@ -19,7 +19,7 @@ def add_arguments(parser):
     parser.add_argument("--resume", metavar="RUN_ID",
                         help="resume an interrupted run (same config) instead of starting one")
     parser.add_argument("--result", metavar="RUN_ID",
-                        help="upload sequence: the calibrate run whose result is written to the unit")
+                        help="upload sequence: a calibrate run that ended PASS, whose result is written to the unit")
     parser.add_argument("--runs-dir", metavar="DIR",
                         help="override station.runs_dir (the SQLite store then lives in DIR too)")
     parser.add_argument("--sim-endpoints", metavar="FILE",
