@@ -66,6 +66,7 @@ def run(args) -> int:
     from host.station.events import EventLog
     from host.station.record import Outcome
     from host.station.runner import Station, read_endpoints, summary_lines
+    from host.station.safety import Terminated
 
     loaded = load_config(args.config)
     serials = read_serials(args)
@@ -78,14 +79,21 @@ def run(args) -> int:
     eps = read_endpoints(args.sim_endpoints) if args.sim_endpoints else None
     events = EventLog(quiet=args.quiet)
     state = {"result_run_id": args.result} if args.result else {}
-    with Station(loaded, runs_dir=args.runs_dir, sim_endpoints=eps, events=events) as st:
-        if args.resume:
-            rec = st.run_unit(args.sequence, serials[0] if serials else "", operator=args.operator,
-                              resume=args.resume, state=state)
-            records = [rec]
-        else:
-            _, records = st.run_batch(args.sequence, serials, operator=args.operator, state=state)
-        runs_dir = st.runs_dir
+    try:
+        with Station(loaded, runs_dir=args.runs_dir, sim_endpoints=eps, events=events) as st:
+            if args.resume:
+                rec = st.run_unit(args.sequence, serials[0] if serials else "",
+                                  operator=args.operator, resume=args.resume, state=state)
+                records = [rec]
+            else:
+                _, records = st.run_batch(args.sequence, serials, operator=args.operator,
+                                          state=state)
+            runs_dir = st.runs_dir
+    except Terminated as exc:
+        # SIGTERM / SIGHUP outside a unit's run (start-up, between units, reports): the station
+        # has been driven to the safe state and closed on the way out of the with block
+        print(f"irhs run: aborted by {exc} (station driven to the safe state)", file=sys.stderr)
+        return 130
     print("\n".join(summary_lines(records, runs_dir)))
     n_pass = sum(r.outcome is Outcome.PASS for r in records)
     print(f"batch: {n_pass}/{len(records)} PASS")

@@ -5,7 +5,11 @@ state before anything else, run a sequence on each unit of a batch, stop everyth
         records = st.run_batch("calibrate", ["SN1", "SN2"], operator="ana")
 
 Every unit run gets its own run directory and engine; the hardware stays connected across the
-batch and is driven to the safe state between units.
+batch and is driven to the safe state between units. SIGTERM and SIGHUP raise
+:class:`host.station.safety.Terminated` for the whole ``with Station(...)`` block (start-up, between
+units, while reports render; inside a run the engine's own handlers make the run ABORTED): the
+block is left through :meth:`Station.close`, which drives the safe state, instead of the signals'
+default action killing the process with the heaters on.
 """
 from __future__ import annotations
 
@@ -24,7 +28,7 @@ from host.station.engine import Engine, new_record
 from host.station.events import EventLog
 from host.station.hardware import backup_factory, open_hardware
 from host.station.record import Outcome, RunRecord
-from host.station.safety import SafetyController, deferred_interrupts
+from host.station.safety import SafetyController, deferred_interrupts, install_signal_handlers
 from host.station.store import RunDir, Store, new_run_id
 
 SEQUENCES = {"calibrate": "sequences.calibrate", "eol": "sequences.eol", "upload": "sequences.upload"}
@@ -72,9 +76,13 @@ class Station:
         self.clock = WallClock()
         self.endpoints = None
         self._mounted = None       # simulated station: the sim device the sensor driver talks to
+        self._restore_signals = None   # the previous SIGTERM/SIGHUP/SIGUSR1 handlers
 
     # ------------------------------------------------------------------------------ lifecycle
     def __enter__(self) -> "Station":
+        # no SafetyController yet: the watchdog interrupts the main thread only inside a run,
+        # whose engine installs handlers bound to it
+        self._restore_signals = install_signal_handlers(None, self.events.emit)
         try:
             self._start()
         except BaseException:
@@ -136,6 +144,9 @@ class Station:
                 self.sim = None
             elif self.control is not None:
                 self.control.close()
+        restore, self._restore_signals = self._restore_signals, None
+        if restore is not None:
+            restore()
 
     # ------------------------------------------------------------------------------ units
     def sim_unit_device(self, serial: str) -> str | None:

@@ -1,6 +1,9 @@
 """`irhs run` as an operator runs it, against simulators started by the test: Ctrl-C twice in
-the sweep, and SIGTERM, each end ABORTED (exit 130) with the heaters off and the axes stopped on
-the simulators and a complete record; a bad serials file is an input error (exit 2)."""
+the sweep, SIGTERM and SIGHUP (the operator's terminal or SSH session went away) each end ABORTED
+(exit 130) with the heaters off and the axes stopped on the simulators and a complete record;
+SIGTERM / SIGHUP outside a unit's run (start-up before the first safe state, while a finished
+run's reports render) exit 130 in the safe state instead of being killed by the signal; a bad
+serials file is an input error (exit 2)."""
 import json
 import signal
 import subprocess
@@ -30,8 +33,34 @@ def sims(tmp_path_factory):
         yield sim
 
 
-def _start(sims, runs, *extra):
-    return subprocess.Popen([sys.executable, "-m", "host.cli", "run", *sims.cli, "--runs-dir",
+#: ``irhs run`` with a station hook that sends the process a signal: argv = hook, signal name,
+#: the irhs arguments. ``start-up``: right after the hardware opened, before the station's safe
+#: state; ``reports``: after a unit's run, where its reports render.
+HOOKED_CLI = """
+import os, signal, sys
+import host.station.runner as runner
+hook, sig = sys.argv[1], getattr(signal, sys.argv[2])
+if hook == "start-up":
+    real = runner.open_hardware
+    def open_then_signal(*a, **k):
+        hw = real(*a, **k)
+        os.kill(os.getpid(), sig)
+        return hw
+    runner.open_hardware = open_then_signal
+else:
+    real = runner.Station._reports_of_run
+    def reports_then_signal(self, rd):
+        os.kill(os.getpid(), sig)
+        return real(self, rd)
+    runner.Station._reports_of_run = reports_then_signal
+from host.cli import main
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+def _start(sims, runs, *extra, hook=None):
+    pre = ["-c", HOOKED_CLI, *hook] if hook else ["-m", "host.cli"]
+    return subprocess.Popen([sys.executable, *pre, "run", *sims.cli, "--runs-dir",
                              str(runs), "--sequence", "calibrate", "--operator", "tester",
                              "--quiet", *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
@@ -48,8 +77,9 @@ def _wait_for_poses(runs, n, timeout_s=60):
     raise AssertionError("the sweep did not get going")
 
 
-@pytest.mark.parametrize("signals", [[signal.SIGINT, signal.SIGINT], [signal.SIGTERM]],
-                         ids=["ctrl_c_twice", "sigterm"])
+@pytest.mark.parametrize("signals", [[signal.SIGINT, signal.SIGINT], [signal.SIGTERM],
+                                     [signal.SIGHUP]],
+                         ids=["ctrl_c_twice", "sigterm", "sighup"])
 def test_signals_abort_to_the_safe_state(sims, tmp_path, signals):
     sims.control.call("reset")
     runs = tmp_path / "runs"
@@ -64,9 +94,43 @@ def test_signals_abort_to_the_safe_state(sims, tmp_path, signals):
     assert_sim_safe(sims.control)
     rec = load_record(rd)
     assert rec.outcome is Outcome.ABORTED
-    assert rec.step("sweep").outcome is Outcome.ABORTED
+    sweep = rec.step("sweep")
+    assert sweep.outcome is Outcome.ABORTED
+    if signals != [signal.SIGINT, signal.SIGINT]:
+        assert signal.Signals(signals[0]).name in sweep.message
     assert rec.step("heaters_off").outcome is Outcome.PASS
     assert "ABORTED" in out
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])
+def test_signal_at_start_up_leaves_the_station_safe(sims, tmp_path, sig):
+    """Between opening the hardware and the station's start-up safe state: no run starts."""
+    sims.control.call("reset")
+    runs = tmp_path / "runs"
+    p = _start(sims, runs, "--serial", "IRHS-T-0001", hook=["start-up", sig])
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130, (p.returncode, err)
+    assert f"aborted by {sig}" in err and "Traceback" not in err
+    assert_sim_safe(sims.control)
+    assert not list(runs.glob("2*")), "a run started after the signal"
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])
+def test_signal_while_reports_render_stops_the_batch_safely(sims, tmp_path, sig):
+    """After the first unit's run (a wrong serial: identify FAILs at once), where its reports
+    render: the batch stops, that run's record is complete, the second unit never starts."""
+    sims.control.call("reset")
+    runs = tmp_path / "runs"
+    p = _start(sims, runs, "--serial", "IRHS-T-9999", "--serial", "IRHS-T-0001",
+               hook=["reports", sig])
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130, (p.returncode, err)
+    assert f"aborted by {sig}" in err and "Traceback" not in err
+    assert_sim_safe(sims.control)
+    dirs = list(runs.glob("2*"))
+    assert len(dirs) == 1, dirs
+    rec = load_record(dirs[0])
+    assert rec.dut_id == "IRHS-T-9999" and rec.outcome is Outcome.FAIL
 
 
 def test_bad_serials_file_is_exit_2(sims, tmp_path):
