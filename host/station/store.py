@@ -46,10 +46,21 @@ _ATTACHMENT_FILES = {
 }
 
 
-def new_run_id(serial: str) -> str:
-    stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-    safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in serial)
-    return f"{stamp}-{safe}-{secrets.token_hex(2)}"
+#: longest id :func:`new_run_id` makes: the parameter block's run_id field (char[32],
+#: firmware/PROTOCOL.md) holds it as it is
+RUN_ID_MAX_CHARS = 32
+
+
+def new_run_id(serial: str | None = None) -> str:
+    """A new unit run's id, also its directory name: the UTC stamp, ``-``, the milliseconds (3
+    digits) and 8 random hex digits, ``20261212T081743Z-123`` + ``1a2b3c4d`` (28 characters, at
+    most ``RUN_ID_MAX_CHARS``: the unit's block stores it whole; no dot, so it is never taken for
+    a file suffix). Ids sort by their start time to the millisecond (equal milliseconds: in random
+    order); the random digits keep runs started in the same millisecond apart (and
+    :meth:`RunDir.create` refuses an existing directory). ``serial`` is accepted for the callers
+    but not part of the id: the record, the database and the block hold the serial."""
+    now = datetime.now(timezone.utc)
+    return f"{now:%Y%m%dT%H%M%SZ}-{now.microsecond // 1000:03d}{secrets.token_hex(4)}"
 
 
 def _fsync_append(path: Path, text: str) -> None:
