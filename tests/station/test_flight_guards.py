@@ -43,7 +43,8 @@ def test_block_run_id_fits_is_unique_and_never_a_cut():
     assert a[:32] == b[:32] and ids[0] != a[:32]
     assert all(x.startswith("20261212T081743Z#") for x in ids)
     assert block_run_id(a) == ids[0]                        # deterministic
-    assert len(new_run_id("IRHS-T-0001")) > BLOCK_RUN_ID_CHARS   # the case is real
+    # the station's own ids fit the block whole (the long ids above stand for older/foreign ones)
+    assert len(new_run_id("IRHS-T-0001")) <= BLOCK_RUN_ID_CHARS
 
 
 def test_full_run_id_finds_the_one_run(tmp_path):
@@ -84,7 +85,7 @@ def test_pass_run_traceable_block_and_upload_refusals(station, sims, tmp_path):
     assert rec.measurement("upload.precommit_mre_px").outcome is Outcome.PASS
     _, active = _unit(st, UNIT1)
     meta = paramblock.decode(active).meta
-    assert len(rec.run_id) > 32 and meta.run_id == block_run_id(rec.run_id)
+    assert len(rec.run_id) <= 32 and meta.run_id == rec.run_id == block_run_id(rec.run_id)
     assert rec.step("upload").data["block_run_id"] == meta.run_id
     s = _db(st)
     try:
