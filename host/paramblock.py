@@ -20,8 +20,6 @@ import struct
 import zlib
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from host.calibration.models import ScaramuzzaModel
 from host.errors import InputError
 
@@ -198,10 +196,6 @@ def check(block: ParameterBlock, serial: str, width: int, height: int) -> None:
         if not _string_ok(_raw_field(block, off, size), nonempty):
             raise ParamBlockError("not printable ASCII followed by NUL padding", reason="bad_string",
                                   field=name, value=_raw_field(block, off, size))
-    corners = np.array([(-0.5, -0.5), (width - 0.5, -0.5), (-0.5, height - 0.5), (width - 0.5, height - 0.5)])
-    up, vp = mdl.from_pixels(corners[:, 0], corners[:, 1])
-    rho = np.linspace(0.0, float(np.max(np.hypot(up, vp))), SHAPE_SAMPLES)
-    theta = np.arctan2(rho, mdl.P(rho))
-    if not (np.all(np.isfinite(theta)) and np.all(np.diff(theta) > 0)):
+    if mdl.shape_failure_rho(width, height, SHAPE_SAMPLES) is not None:
         raise ParamBlockError("field angle does not increase over the whole image", reason="shape",
                               field="a", value=mdl.a)

@@ -285,6 +285,26 @@ class ScaramuzzaModel:
         vp = v - self.v0
         return (u - self.u0 - self.s * vp) / self.k, vp
 
+    def shape_failure_rho(self, width: int | None = None, height: int | None = None,
+                          samples: int = 257) -> float | None:
+        """firmware/PROTOCOL.md's model-shape rule: the field angle theta(rho) = atan2(rho, P(rho))
+        must be finite and strictly increasing at ``samples`` equally spaced rho in
+        [0, rho_corner], rho_corner the largest |(u', v')| of the four outer image corners of a
+        ``width`` x ``height`` sensor (default: the model's), so that every pixel has exactly one
+        ray. Returns None if the model keeps the rule, else the first sampled rho (px) where it
+        fails. The one implementation of the rule on the host (RESULT.json loading, block checks)."""
+        w = self.width if width is None else width
+        h = self.height if height is None else height
+        corners = np.array([(-0.5, -0.5), (w - 0.5, -0.5), (-0.5, h - 0.5), (w - 0.5, h - 0.5)])
+        up, vp = self.from_pixels(corners[:, 0], corners[:, 1])
+        rho = np.linspace(0.0, float(np.max(np.hypot(up, vp))), samples)
+        with np.errstate(all="ignore"):
+            P = self.P(rho)
+            theta = np.arctan2(rho, P)
+            bad = ~np.isfinite(P) | ~np.isfinite(theta)
+            bad[1:] |= ~(np.diff(theta) > 0)
+        return float(rho[int(np.argmax(bad))]) if bad.any() else None
+
     def unproject(self, uv):
         uv = np.atleast_2d(np.asarray(uv, float))
         up, vp = self.from_pixels(uv[:, 0], uv[:, 1])

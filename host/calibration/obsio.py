@@ -246,18 +246,9 @@ def check_model_shape(model: ScaramuzzaModel, path="RESULT.json") -> None:
     in [0, rho_corner] (rho_corner: the largest |(u', v')| of the image's four outer corners), so
     that every pixel of the image has exactly one ray. InputError names the coefficient whose term
     dominates P where the rule first fails."""
-    w, h = model.width, model.height
-    corners = np.array([(-0.5, -0.5), (w - 0.5, -0.5), (-0.5, h - 0.5), (w - 0.5, h - 0.5)])
-    up, vp = model.from_pixels(corners[:, 0], corners[:, 1])
-    rho = np.linspace(0.0, float(np.max(np.hypot(up, vp))), 257)
-    with np.errstate(all="ignore"):
-        P = model.P(rho)
-        theta = np.arctan2(rho, P)
-        bad = ~np.isfinite(P) | ~np.isfinite(theta)
-        bad[1:] |= ~(np.diff(theta) > 0)
-    if not bad.any():
+    r = model.shape_failure_rho()
+    if r is None:
         return
-    r = float(rho[int(np.argmax(bad))])
     names = _intrinsic_names(model.order)[4:]
     with np.errstate(all="ignore"):
         terms = np.abs(np.asarray(model.a) * r ** np.array([0] + list(range(2, model.order + 1)),
