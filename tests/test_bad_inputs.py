@@ -258,3 +258,21 @@ def test_obs_csv_with_bom_reads_like_without(tmp_path):
     assert (tmp_path / "bom.csv").read_bytes()[:3] == b"\xef\xbb\xbf"
     for name in ("pose", "omega_x_deg", "omega_z_deg", "target_idx0", "uv"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_render_reads_a_result_json_with_a_bom(tmp_path):
+    """A RESULT.json saved by an editor with a UTF-8 BOM is the same model (render, detect --model)."""
+    import json
+
+    from host.calibration.obsio import extrinsics_to_dict
+    from host.calibration.simulation import TABLE2_TRUE_EXTRINSICS
+    from host.frames.io import read_model_with_geometry
+
+    doc = {"intrinsics": {"u0": 195.0, "v0": 150.0, "k": 1.005, "s": 0.005, "a0": 136.9,
+                          "a2": -0.0027, "a3": 2.43e-6, "a4": -1.98e-8, "width": 384, "height": 288},
+           "extrinsics": extrinsics_to_dict(TABLE2_TRUE_EXTRINSICS)}
+    plain, bom = tmp_path / "plain.json", tmp_path / "bom.json"
+    plain.write_text(json.dumps(doc), encoding="utf-8")
+    bom.write_text(json.dumps(doc), encoding="utf-8-sig")
+    (m1, e1), (m2, e2) = read_model_with_geometry(plain), read_model_with_geometry(bom)
+    assert m1 == m2 and e1.alpha_deg == e2.alpha_deg

@@ -110,15 +110,9 @@ def read_frame(path, shape=(SENSOR_HEIGHT, SENSOR_WIDTH), adc_bits: int = 14) ->
 def read_model_with_geometry(path, purpose: str = "place the targets"):
     """(camera model, Extrinsics) from a RESULT.json that has an extrinsics block (mount and target
     positions); InputError naming the file otherwise."""
-    from host.calibration.obsio import parse_result_json
+    from host.calibration.obsio import parse_result_json, read_text
 
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError("no such file", path=str(path)) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(f"cannot read: {exc}", path=str(path)) from exc
-    model, extrinsics = parse_result_json(text, str(path))
+    model, extrinsics = parse_result_json(read_text(path), str(path))
     if extrinsics is None:
         raise InputError(f"needs an 'extrinsics' block (mount and target positions) to {purpose}",
                          path=str(path), field="extrinsics")
