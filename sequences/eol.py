@@ -13,6 +13,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from host.calibration.estimator import predict_uv
+from host.calibration.geometry import ARCSEC_PER_RAD
 from host.calibration.simulation import Extrinsics
 from host.station.engine import Step
 from host.station.record import Outcome
@@ -21,7 +22,6 @@ from sequences.calibrate import acquisition_steps, captured_rows
 from sequences.common import guess_of, observations_from_rows
 
 NAME = "eol"
-ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
 
 
 def steps() -> list[Step]:

@@ -10,6 +10,9 @@ import numpy as np
 
 OFFSET_FORMS = ("printed", "correct")
 
+#: arcseconds per radian (angular errors are reported in arcsec)
+ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
+
 #: Order of the two table rotations (see docs/CONVENTIONS.md, "Table axis order").
 #: ``"printed"``: R_P_B = R(X, omega_x) R(Z, omega_z), Eq. 4 exactly as printed; Z is then the axis
 #: fixed in B (the outer axis). With the targets on B's Z axis the Z sweep barely moves them: the

@@ -29,6 +29,7 @@ import numpy as np
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from host.calibration.geometry import ARCSEC_PER_RAD
 from host.errors import ConfigError, InputError
 from host.station.yamlload import line_of, load_yaml, plain
 
@@ -256,7 +257,6 @@ def _lim(units, low=None, high=None, ml=None, mh=None) -> Limit:
     return Limit(units=units, low=low, high=high, marginal_low=ml, marginal_high=mh)
 
 
-ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
 #: ``verify_angular_rms_arcsec`` and ``verify_mre_px`` limits may disagree by at most this factor
 #: (see :func:`expected_angular_rms_arcsec`); more is a ConfigError
 LIMIT_CONSISTENCY_FACTOR = 2.0
