@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from host.calibration.geometry import AXIS_ORDERS, OFFSET_FORMS
 from host.calibration.models import OCamModel, ScaramuzzaModel, fit_invpol, scaramuzza_to_ocam
 from host.calibration.simulation import CalibrationGuess, Extrinsics, Observations
 from host.errors import InputError
@@ -299,10 +300,10 @@ def parse_result_json(text: str, path="RESULT.json") -> tuple[ScaramuzzaModel, E
                 raise InputError("missing key", path=path, field=f"extrinsics.{k}")
         if not isinstance(e["targets"], list) or not e["targets"]:
             raise InputError("must be a list of [x, y, z]", path=path, field="extrinsics.targets")
-        if e.get("offset_form", "printed") not in ("printed", "correct"):
+        if e.get("offset_form", "printed") not in OFFSET_FORMS:
             raise InputError("must be 'printed' or 'correct'", path=path,
                              field="extrinsics.offset_form", value=e.get("offset_form"))
-        if e.get("axis_order", "printed") not in ("printed", "physical"):
+        if e.get("axis_order", "printed") not in AXIS_ORDERS:
             raise InputError("must be 'printed' or 'physical'", path=path,
                              field="extrinsics.axis_order", value=e.get("axis_order"))
         ex = Extrinsics(np.stack([_vector(t, 3, path, "extrinsics.targets") for t in e["targets"]]),
