@@ -27,14 +27,13 @@ def guess_of(cfg) -> CalibrationGuess:
 def guess_model(cfg) -> RoughModel:
     g = cfg.guess
     cam = EquidistantModel.from_mm(g.u0, g.v0, g.f_mm, g.pitch_um, width=g.width, height=g.height)
-    return RoughModel(cam, np.array(g.targets, float), np.array(g.camera_xyz, float),
-                      g.alpha_deg, g.beta_deg, g.phi_deg, cfg.estimator.offset_form, "guess",
-                      cfg.estimator.axis_order)
+    ex = Extrinsics(np.array(g.targets, float), np.array(g.camera_xyz, float), g.alpha_deg,
+                    g.beta_deg, g.phi_deg, cfg.estimator.offset_form, cfg.estimator.axis_order)
+    return RoughModel(cam, ex, "guess")
 
 
 def model_of_result(intrinsics: ScaramuzzaModel, ex: Extrinsics, source: str) -> RoughModel:
-    return RoughModel(intrinsics, np.asarray(ex.targets, float), np.asarray(ex.camera_xyz, float),
-                      ex.alpha_deg, ex.beta_deg, ex.phi_deg, ex.offset_form, source, ex.axis_order)
+    return RoughModel(intrinsics, ex, source)
 
 
 def observations_from_rows(rows) -> Observations:

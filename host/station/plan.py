@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from host.calibration.geometry import field_angle_deg, targets_in_camera
+from host.calibration.geometry import field_angle_deg
+from host.calibration.simulation import Extrinsics
 
 FIELD_MIN_DEG = 30.0        # the blind centre
 FIELD_MAX_DEG = 90.0
@@ -48,20 +49,13 @@ class RoughModel:
     """A camera + extrinsics good enough to predict where spots land (not the calibration)."""
 
     camera: object               # a host.calibration.models model (project(X_cam) -> uv, valid)
-    targets: np.ndarray          # (K, 3) in B
-    camera_xyz: np.ndarray
-    alpha_deg: float
-    beta_deg: float
-    phi_deg: float
-    offset_form: str = "correct"
+    extrinsics: Extrinsics       # mount, targets, offset form and table axis order
     source: str = "guess"        # "guess" | "fit@<n points>"
-    axis_order: str = "printed"  # host.calibration.geometry.AXIS_ORDERS
 
     def predict(self, omega_x_deg: float, omega_z_deg: float):
         """(K, 2) predicted pixels and (K,) field angles (deg) of each target at one pose."""
-        X = targets_in_camera(self.targets, self.camera_xyz, self.alpha_deg, self.beta_deg,
-                              self.phi_deg, [omega_x_deg], [omega_z_deg], self.offset_form,
-                              self.axis_order)[0]
+        X = self.extrinsics.points_in_camera(np.array([float(omega_x_deg)]),
+                                             np.array([float(omega_z_deg)]))[0]
         uv, _ = self.camera.project(X)
         return uv, field_angle_deg(X)
 
