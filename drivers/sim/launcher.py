@@ -15,6 +15,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 
+from drivers.errors import DriverConfigError
 from drivers.sim.config import SimConfig
 from drivers.sim.control import ControlClient, ControlError
 
@@ -121,35 +122,75 @@ def start_simulators(sim_config: SimConfig | dict | None = None) -> SimHandle:
     return SimHandle(proc, msg["endpoints"], msg["control"], cfg)
 
 
+def _table_modbus_tcp(ep: dict, opts: dict) -> tuple[str, str, dict]:
+    return "table", "modbus_tcp", {"host": ep["host"], "port": ep["port"],
+                                   "unit_id": opts.get("unit_id", 1),
+                                   "word_order": opts.get("word_order", "big")}
+
+
+def _table_rtu(ep: dict, opts: dict) -> tuple[str, str, dict]:
+    return "table", "modbus_rtu", {"port": ep["url"], "unit_id": opts.get("unit_id", 1),
+                                   "word_order": opts.get("word_order", "big")}
+
+
+def _table_ascii(ep: dict, opts: dict) -> tuple[str, str, dict]:
+    return "table", "ascii", {"port": ep["url"]}
+
+
+def _supply_scpi(ep: dict, opts: dict) -> tuple[str, str, dict]:
+    return "heater", "scpi", {"host": ep["host"], "port": ep["port"]}
+
+
+def _supply_rd60xx(ep: dict, opts: dict) -> tuple[str, str, dict]:
+    units = opts.get("units", {1: 1, 2: 2, 3: 3})
+    where = ({"port": ep["url"]} if ep.get("framer", "rtu") == "rtu"
+             else {"host": ep["host"], "tcp_port": ep["port"]})
+    return "heater", "rd60xx", {"units": [{"channel": int(ch), "unit_id": int(u), **where}
+                                          for u, ch in units.items()]}
+
+
+def _sensor_slcan(ep: dict, opts: dict) -> tuple[str, str, dict]:
+    """drivers/sensor_can.py through python-can's slcan interface on the simulator's TCP port
+    (its ``url``, ``bufsocket://``). The bus timing is the simulated unit's: from the endpoint,
+    else from its options, else their defaults. Simulated units hold the documented demo secret
+    (firmware/PROTOCOL.md 4.1), so ``key_source`` is ``demo``."""
+    def bus(key, default):
+        return ep[key] if ep.get(key) is not None else opts.get(key, default)
+
+    fd = bool(bus("fd", False))
+    settings = {"interface": "slcan", "channel": ep["url"], "bitrate": int(bus("bitrate", 1_000_000)),
+                "fd": fd, "key_source": "demo"}
+    if fd and bus("data_bitrate", None) is not None:
+        settings["data_bitrate"] = int(bus("data_bitrate", None))
+    return "sensor", "uds_can", settings
+
+
+#: simulated device kind (drivers.sim.devices.DEVICE_KINDS) -> its ``(role, driver, settings)``
+SIM_DRIVER_SETTINGS = {"table_modbus_tcp": _table_modbus_tcp, "table_rtu": _table_rtu,
+                       "table_ascii": _table_ascii, "supply_scpi": _supply_scpi,
+                       "supply_rd60xx": _supply_rd60xx, "sensor_slcan": _sensor_slcan}
+
+
 def driver_settings_for(ep: dict, options: dict | None = None, *, buffered: bool = False
                         ) -> tuple[str, str, dict]:
     """``(role, driver, settings)`` for the real driver of a simulated device, from its endpoint
     (as ``start_simulators`` / ``irhs sim up`` report it) and the device's config options, e.g.
     ``("table", "modbus_rtu", {"port": "socket://127.0.0.1:40123", "unit_id": 1, ...})``; pass to
-    ``drivers.registry.create(role, driver, {**settings, **your_extras})``.
-    ``buffered``: serial-style URLs as ``bufsocket://`` (drivers.serial_urls) instead of
-    pyserial's ``socket://``, whose ``in_waiting`` reports at most 1 byte and makes pymodbus' RTU
-    client poll byte by byte (about 25 ms per request instead of about 2 ms)."""
-    opts = options or {}
+    ``drivers.registry.create(role, driver, {**settings, **your_extras})``. Every simulated
+    device kind has an entry in :data:`SIM_DRIVER_SETTINGS`; an endpoint of any other kind
+    raises :class:`drivers.errors.DriverConfigError` naming that kind.
+
+    ``buffered``: serial-style ``socket://`` URLs as ``bufsocket://`` (drivers.serial_urls)
+    instead, whose reads are not limited by pyserial's ``in_waiting`` of at most 1 byte (which
+    makes pymodbus' RTU client poll byte by byte: about 25 ms per request instead of about 2 ms).
+    The simulated sensor publishes a ``bufsocket://`` URL as its ``url`` already (the plain
+    one as ``socket_url``): its CAN channel is that ``url`` either way."""
     ep = dict(ep)
-    if buffered and "url" in ep:
-        ep["url"] = ep["url"].replace("socket://", "bufsocket://", 1)
-    kind = ep["kind"]
-    if kind == "table_modbus_tcp":
-        return "table", "modbus_tcp", {"host": ep["host"], "port": ep["port"],
-                                       "unit_id": opts.get("unit_id", 1),
-                                       "word_order": opts.get("word_order", "big")}
-    if kind == "table_rtu":
-        return "table", "modbus_rtu", {"port": ep["url"], "unit_id": opts.get("unit_id", 1),
-                                       "word_order": opts.get("word_order", "big")}
-    if kind == "table_ascii":
-        return "table", "ascii", {"port": ep["url"]}
-    if kind == "supply_scpi":
-        return "heater", "scpi", {"host": ep["host"], "port": ep["port"]}
-    if kind == "supply_rd60xx":
-        units = opts.get("units", {1: 1, 2: 2, 3: 3})
-        where = ({"port": ep["url"]} if ep.get("framer", "rtu") == "rtu"
-                 else {"host": ep["host"], "tcp_port": ep["port"]})
-        return "heater", "rd60xx", {"units": [{"channel": int(ch), "unit_id": int(u), **where}
-                                              for u, ch in units.items()]}
-    raise KeyError(f"no real driver known for simulated device kind {kind!r}")
+    if buffered and str(ep.get("url", "")).startswith("socket://"):
+        ep["url"] = "buf" + ep["url"]
+    kind = ep.get("kind")
+    make = SIM_DRIVER_SETTINGS.get(kind)
+    if make is None:
+        raise DriverConfigError(f"no real driver known for simulated device kind {kind!r} "
+                                f"(known kinds: {', '.join(SIM_DRIVER_SETTINGS)})")
+    return make(ep, options or {})

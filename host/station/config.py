@@ -451,19 +451,20 @@ def _sim_placeholder_settings(cfg: StationConfig, dev: DeviceSection, model, pat
     configured settings, completed with what ``host.station.hardware.device_settings`` fills in at
     start-up (the address, an RD60xx ``units`` list from the simulated device) from a placeholder
     endpoint. The configured driver must be the one the simulated device's kind speaks."""
+    from drivers.errors import DriverConfigError
+    from drivers.sim.launcher import driver_settings_for
     from host.station.hardware import device_settings, sim_device_options
 
     kind = next(d.kind for d in cfg.simulator.devices if d.name == dev.sim_device)
     opts = sim_device_options(cfg, dev) or {}
     ep = {"kind": kind, "host": "127.0.0.1", "port": 0, "url": "socket://127.0.0.1:0",
           "framer": opts.get("framer", "rtu")}
-    from drivers.sim.launcher import driver_settings_for
-
     try:
         driver = driver_settings_for(ep, opts)[1]
-    except KeyError:
-        driver = None              # a kind without a table entry (sensors): address only
-    if driver is not None and driver != dev.driver:
+    except DriverConfigError as exc:      # a simulated kind no real driver is known for
+        raise ConfigError(str(exc), path=str(path), field=_key_path(loc + ("sim_device",)),
+                          value=dev.sim_device, line=line_of(data, loc + ("sim_device",))) from exc
+    if driver != dev.driver:
         raise ConfigError(f"simulated device {dev.sim_device!r} ({kind}) needs driver {driver!r}",
                           path=str(path), field=_key_path(loc + ("driver",)), value=dev.driver,
                           line=line_of(data, loc + ("driver",)))

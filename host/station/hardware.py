@@ -8,39 +8,21 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from drivers import registry
-from drivers.errors import DriverError
+from drivers.errors import DriverConfigError, DriverError
 from host.errors import ConfigError, SafetyError
 
 ROLE_OF = {"table": "table", "heaters": "heater", "sensor": "sensor"}
-
-
-def _endpoint_settings(model, settings: dict, ep: dict) -> dict:
-    """Put a simulator endpoint into a driver's settings: ``host``/``port`` where the driver takes
-    a TCP address; a ``socket://host:port`` URL where it takes a serial port or CAN channel."""
-    out = dict(settings)
-    fields = getattr(model, "model_fields", {})
-    url = ep.get("url") or f"socket://{ep['host']}:{ep['port']}"
-    if "host" in fields:
-        out["host"] = ep["host"]
-        if "port" in fields:
-            out["port"] = ep["port"]
-    elif "port" in fields:             # serial-style: a pyserial URL
-        out["port"] = url
-    elif "channel" in fields:          # python-can channel (slcan over socket://)
-        out["channel"] = url
-    elif "url" in fields:
-        out["url"] = url
-    return out
 
 
 def device_settings(dev, model=None, endpoint: dict | None = None,
                     sim_options: dict | None = None) -> dict:
     """The settings one driver is constructed with: the configured ``dev.settings``, its
     ``name`` defaulting to the configured device name (driver errors then name it), and on a
-    simulated station the simulated device's address from its ``endpoint`` (``{"kind", "host",
-    "port", "url", ...}``): through ``drivers.sim.launcher.driver_settings_for`` (which also fills
-    an RD60xx supply's ``units`` list from the simulated device's ``sim_options``) for the kinds it
-    knows, else the endpoint's address in the settings' address field (sensors: the CAN channel)."""
+    simulated station what the simulated device dictates, from its ``endpoint`` (``{"kind",
+    "host", "port", "url", ...}``) and ``sim_options`` through
+    ``drivers.sim.launcher.driver_settings_for``: its address (a sensor's CAN channel and bus
+    timing), an RD60xx supply's ``units`` list. A simulated device whose kind needs another
+    driver than the configured one, or that no real driver is known for, is a ConfigError."""
     settings = dict(dev.settings)
     fields = getattr(model, "model_fields", {})
     if "name" in fields:
@@ -51,8 +33,8 @@ def device_settings(dev, model=None, endpoint: dict | None = None,
 
     try:
         _role, driver, filled = driver_settings_for(endpoint, sim_options)
-    except KeyError:
-        return _endpoint_settings(model, settings, endpoint)
+    except DriverConfigError as exc:
+        raise ConfigError(str(exc), field=f"{dev.name}.sim_device", value=dev.sim_device) from exc
     if driver != dev.driver:
         raise ConfigError(f"simulated device {dev.sim_device!r} ({endpoint.get('kind')}) needs "
                           f"driver {driver!r}", field=f"{dev.name}.driver", value=dev.driver)

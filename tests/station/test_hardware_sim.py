@@ -64,3 +64,60 @@ def test_sim_device_of_another_protocol_is_a_config_error(tmp_path):
         _rd60xx_config(tmp_path, heater_driver="scpi")
     msg = str(ei.value)
     assert "hardware.heaters[0].driver" in msg and "'scpi'" in msg and "needs driver 'rd60xx'" in msg
+
+
+def test_sensor_endpoint_has_its_own_driver_settings(tmp_path):
+    """The simulated sensor's endpoint gives the uds_can driver's settings (no fallback): its
+    bufsocket:// channel, the unit's bus timing and the demo key; those settings reach the
+    simulated unit over slcan/CAN and read its serial and its (unlocked) store."""
+    from drivers import registry
+    from drivers.sim.launcher import driver_settings_for
+
+    dev = {"kind": "sensor_slcan", "name": "u", "serial": "IRHS-DS-01", "seed": 4,
+           "bitrate": 500000, "truth_path": str(tmp_path / "truth.json")}
+    with start_simulators({"time_scale": 0, "devices": [dev]}) as sim:
+        ep = sim.endpoint("u")
+        role, driver, st = sim.driver_settings("u")
+        assert (role, driver) == ("sensor", "uds_can")
+        assert st == {"interface": "slcan", "channel": ep["url"], "bitrate": 500000, "fd": False,
+                      "key_source": "demo"}
+        assert st["channel"].startswith("bufsocket://")
+        # already buffered: ``buffered`` leaves the sensor's URL as it is
+        assert driver_settings_for(ep, buffered=True)[2]["channel"] == ep["url"]
+        with registry.create(role, driver, {**st, "name": "sensor"}) as sensor:
+            assert sensor.identify().serial == "IRHS-DS-01"
+            sensor.enter_session("programming")
+            sensor.unlock()                  # the demo key is the simulated unit's secret
+            sensor.enter_session("default")
+
+
+def test_sensor_settings_from_options_without_endpoint_timing():
+    """An endpoint without bus timing (a config's placeholder) takes it from the device options."""
+    from drivers.sim.launcher import driver_settings_for
+
+    ep = {"kind": "sensor_slcan", "host": "127.0.0.1", "port": 0, "url": "socket://127.0.0.1:0"}
+    _, _, st = driver_settings_for(ep, {"fd": True, "data_bitrate": 2000000})
+    assert (st["fd"], st["data_bitrate"], st["bitrate"]) == (True, 2000000, 1000000)
+
+
+def test_unknown_simulated_kind_is_a_driver_config_error():
+    from drivers.errors import DriverConfigError
+    from drivers.sim.launcher import driver_settings_for
+
+    with pytest.raises(DriverConfigError, match="'laser_tracker'.*known kinds: .*sensor_slcan"):
+        driver_settings_for({"kind": "laser_tracker", "host": "127.0.0.1", "port": 1})
+
+
+def test_station_config_refuses_a_simulated_kind_without_a_real_driver(tmp_path, monkeypatch):
+    """A device kind registered in the simulator host that no real driver is known for: the
+    config names the device, the kind and the key (before: silently given the address only)."""
+    from drivers.sim import devices
+
+    monkeypatch.setitem(devices.DEVICE_KINDS, "table_ascii_v2",
+                        ("drivers.sim.line_servers", "create_table_ascii", "LineOptions"))
+    data = small_config_data(tmp_path)
+    data["simulator"]["devices"][0] = {"kind": "table_ascii_v2", "name": "table_tcp"}
+    with pytest.raises(ConfigError) as ei:
+        parse_config(yaml.safe_dump(data, sort_keys=False), str(tmp_path / "k.yaml"))
+    msg = str(ei.value)
+    assert "k.yaml" in msg and "hardware.table.sim_device" in msg and "'table_ascii_v2'" in msg
