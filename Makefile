@@ -12,7 +12,8 @@ JOBS      ?= 2
 
 all: test
 
-$(STAMP): pyproject.toml
+# pip install -e also builds the optional compiled calibration kernel (setup.py) in place.
+$(STAMP): pyproject.toml setup.py host/calibration/_kernel.c
 	$(PY) -m venv $(VENV)
 	$(VPY) -m pip install -q --upgrade pip
 	$(VPY) -m pip install -q -e '.[test]'
@@ -35,8 +36,10 @@ test-fw: firmware
 	  cd $(FW_BUILD) && { ctest --output-on-failure -j $(JOBS); rc=$$?; \
 	  grep -hE "bad outcomes|invariant violations" Testing/Temporary/LastTest.log; exit $$rc; } ; fi
 
+# IRHS_REQUIRE_KERNEL=1: a kernel that failed to build is a test failure here, not a silent
+# fallback to the (slower) numpy reference.
 test-py: venv firmware
-	$(VPY) -m pytest -q
+	IRHS_REQUIRE_KERNEL=1 $(VPY) -m pytest -q
 
 test: test-fw test-py
 
@@ -47,4 +50,4 @@ bench: venv firmware
 	@for b in bench/bench_*.py; do echo "== $$b"; $(VPY) $$b || exit 1; done
 
 clean:
-	rm -rf $(FW_BUILD) .pytest_cache
+	rm -rf $(FW_BUILD) .pytest_cache build host/calibration/_kernel*.so

@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests" / "calibration"))
 
-from host.calibration.estimator import CalibrationOptions, calibrate  # noqa: E402
+from host.calibration.estimator import CalibrationOptions, calibrate, kernel_available  # noqa: E402
 from host.calibration.fig8 import parse_sigmas, run_fig8  # noqa: E402
 from host.calibration.models import TABLE2_TRUE_INTRINSICS  # noqa: E402
 from host.calibration.obsio import load_model  # noqa: E402
@@ -60,10 +60,13 @@ def _median_time(obs, options, repeats):
 
 SOLVERS = (   # label, options; the first is ours (the default), the others run the same steps
     ("ours", CalibrationOptions()),
+    ("ours numpy kernel", CalibrationOptions(kernel="numpy")),   # "C": the default kernel (auto)
     ("scipy lm analytic", CalibrationOptions(method="lm")),
-    ("scipy lm 2-point", CalibrationOptions(method="lm", jacobian="2-point")),
-    ("scipy trf 2-point", CalibrationOptions(method="trf", jacobian="2-point")),
     ("scipy lm 2-point model-API", CalibrationOptions(method="lm", jacobian="2-point-model")),
+    ("scipy lm 2-point fused numpy", CalibrationOptions(method="lm", jacobian="2-point",
+                                                        kernel="numpy")),
+    ("scipy lm 2-point fused C", CalibrationOptions(method="lm", jacobian="2-point")),
+    ("scipy trf 2-point fused C", CalibrationOptions(method="trf", jacobian="2-point")),
 )
 
 
@@ -76,7 +79,7 @@ def bench_speed(repeats: int, seeds: int):
     calibrate(simulate(0.0, 0)[1])   # warm-up (imports, caches)
     cases = [("noise-free", simulate(0.0, 0)[1])] + [
         (f"sigma 1 px seed {s}", simulate(1.0, 1000 + s)[0]) for s in range(seeds)]
-    reps = {"ours": repeats, "scipy lm analytic": repeats}
+    reps = {"ours": repeats, "ours numpy kernel": repeats, "scipy lm analytic": repeats}
     times = {lab: {c: [] for c, _ in cases} for lab, _ in SOLVERS}
     results = {}
     for rnd in range(repeats):
@@ -104,13 +107,19 @@ def bench_speed(repeats: int, seeds: int):
     print("   median over the data sets: " + ", ".join(
         f"{lab} {1e3 * overall[lab]:.1f} ms" for lab in labels))
     ratio = {lab: overall[lab] / overall["ours"] for lab in labels}
-    print(f"   ours {1e3 * overall['ours']:.1f} ms (goal <= 30 ms); finite-difference solves / ours "
-          f"(goal >= 20x): 'lm' + '2-point' {ratio['scipy lm 2-point']:.1f}x, 'trf' + '2-point' "
-          f"{ratio['scipy trf 2-point']:.1f}x (same fused residual), 'lm' + '2-point' of the "
-          f"residual through the public model API {ratio['scipy lm 2-point model-API']:.1f}x; "
-          f"scipy 'lm' with our analytic Jacobian / ours {ratio['scipy lm analytic']:.1f}x")
+    goal = ratio["scipy lm 2-point model-API"]
+    print(f"   ours {1e3 * overall['ours']:.1f} ms (goal <= 30 ms), compiled kernel "
+          f"{'built' if kernel_available() else 'NOT built (numpy reference)'}")
+    print(f"   the same three steps with scipy 'lm' + '2-point' finite differences of the residual "
+          f"written through the public model API / ours: {goal:.1f}x (goal >= 20x)")
+    print(f"   (finite differences of our own fused residual, numpy / compiled: "
+          f"{ratio['scipy lm 2-point fused numpy']:.1f}x / {ratio['scipy lm 2-point fused C']:.1f}x; "
+          f"scipy 'trf' (least_squares' default) + '2-point' of the compiled one: "
+          f"{ratio['scipy trf 2-point fused C']:.1f}x; scipy 'lm' with our analytic Jacobian: "
+          f"{ratio['scipy lm analytic']:.1f}x; ours with the numpy kernel: "
+          f"{ratio['ours numpy kernel']:.2f}x)")
     print(f"   load average after: {os.getloadavg()[0]:.2f}")
-    return overall["ours"] <= 0.030, overall
+    return overall["ours"] <= 0.030 and goal >= 20.0, overall
 
 
 def bench_fig8(runs: int, workers: int, sigmas: str):
@@ -168,7 +177,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     runs = a.runs or (20 if a.quick else 200)
     results = {"noise-free": bench_noise_free()}
-    results["speed <= 30 ms"], _ = bench_speed(a.repeats, a.seeds)
+    results["speed <= 30 ms and >= 20x"], _ = bench_speed(a.repeats, a.seeds)
     results["ocamcalib"] = bench_ocam()
     if not a.no_fig8:
         results["fig8"], _ = bench_fig8(runs, a.workers, a.sigmas)

@@ -30,10 +30,21 @@ from host.calibration.models import EquidistantModel, ScaramuzzaModel, branch_en
 from host.calibration.simulation import CalibrationGuess, Extrinsics, Observations
 from host.errors import InputError
 
+try:   # the compiled residual + Jacobian (setup.py builds it; optional)
+    from host.calibration import _kernel
+except ImportError:      # pragma: no cover - depends on the build
+    _kernel = None
+
 RHO_SCALE_PX = 100.0   # internal scaling of the polynomial coefficients: b_i = a_i * R^(i-1)
 ROBUST_LOSSES = ("soft_l1", "huber", "cauchy", "arctan")
 METHODS = ("dense", "lm", "trf")
 JACOBIANS = ("analytic", "2-point", "2-point-model")
+KERNELS = ("auto", "c", "numpy")
+
+
+def kernel_available() -> bool:
+    """True when the compiled residual/Jacobian (host.calibration._kernel) is built."""
+    return _kernel is not None
 
 
 @dataclass(frozen=True)
@@ -75,6 +86,7 @@ class CalibrationOptions:
     xtol: float = 1e-12
     gtol: float = 3e-4
     max_nfev: int = 5000
+    kernel: str = "auto"                 # KERNELS: "c" compiled, "numpy" reference, "auto" c if built
 
 
 @dataclass
@@ -191,12 +203,20 @@ class _Geometry:
         Rpb = R_P_B(np.asarray(obs.omega_x_deg)[self.order], np.asarray(obs.omega_z_deg)[self.order],
                     axis_order)
         self.RpbT = np.ascontiguousarray(Rpb.transpose(1, 2, 0))    # [l, j, i] = Rpb_i[l, j]
-        B = np.zeros((3, self.n, 3 * n_targets))
-        for k in range(n_targets):
-            a, b = self.bounds[k], self.bounds[k + 1]
-            B[:, a:b, 3 * k:3 * k + 3] = self.RpbT[:, :, a:b].transpose(0, 2, 1)
-        self.B = B.reshape(3 * self.n, 3 * n_targets)
+        self.bounds_f = self.bounds.astype(float)
         self.uv_t = np.ascontiguousarray(np.asarray(obs.uv, float)[self.order].T)   # (2, n)
+        self._B = None
+
+    @property
+    def B(self):
+        """The map (3n, 3K) with X_P = B @ targets (built on first use: the numpy reference)."""
+        if self._B is None:
+            B = np.zeros((3, self.n, 3 * self.K))
+            for k in range(self.K):
+                a, b = self.bounds[k], self.bounds[k + 1]
+                B[:, a:b, 3 * k:3 * k + 3] = self.RpbT[:, :, a:b].transpose(0, 2, 1)
+            self._B = B.reshape(3 * self.n, 3 * self.K)
+        return self._B
 
 
 class _Problem:
@@ -218,7 +238,7 @@ class _Problem:
 
     def __init__(self, obs: Observations, n_targets: int, offset_form: str, z1: float,
                  kind: str, order: int, width: int, height: int, geometry: _Geometry | None = None,
-                 axis_order: str = "printed"):
+                 axis_order: str = "printed", kernel: str = "auto"):
         self.obs, self.K, self.form, self.z1 = obs, n_targets, offset_form, z1
         self.kind, self.order, self.width, self.height = kind, order, width, height
         geo = self.geo = _Geometry(obs, n_targets, axis_order) if geometry is None else geometry
@@ -235,9 +255,7 @@ class _Problem:
         # (column, row slice, component j) of every free target coordinate
         self._tg_blocks = [(c, slice(geo.bounds[f // 3], geo.bounds[f // 3 + 1]), f % 3)
                            for c, f in enumerate(self._free_cols)]
-        self._JT = np.zeros((self.nx, 2, n))
-        self._JT[self.n_ext, 0] = 1.0
-        self._JT[self.n_ext + 1, 1] = 1.0
+        self._JT_buf = None                  # the numpy reference's J^T (made on first use)
         self._JX = np.empty((2, 3, n))
         self._W = np.empty((order, n))
         self._res = np.empty((2, n))
@@ -246,6 +264,30 @@ class _Problem:
         self._rho_max = 4.0 * float(np.hypot(width, height))      # as the models' tables
         self._lut_unit = np.linspace(0.0, 1.0, self._LUT_N)
         self.jac_costs: list = []
+        if kernel == "c" and _kernel is None:
+            raise InputError("the compiled kernel is not built (pip install -e . builds it; "
+                             "use kernel 'numpy' or 'auto')", field="kernel", value=kernel)
+        self.kernel = "c" if kernel in ("c", "auto") and _kernel is not None else "numpy"
+        self._cstate = None                  # (x, Jacobian written) of the latest C evaluation
+        self._rho_c = np.zeros(n)            # the C kernel's roots (its warm start)
+        self._Jc = np.empty((2 * n, self.nx)) if self.kernel == "c" else None   # its J (2n, P)
+        self._c_warm = False                 # _rho_c holds roots of a previous evaluation
+        self._pscale_t = tuple(self._pscale.tolist())
+
+    @property
+    def _JT(self):
+        """The numpy reference's J^T buffer (P, 2, n); its constant entries are written once."""
+        if self._JT_buf is None:
+            self._JT_buf = np.zeros((self.nx, 2, self.n))
+            self._JT_buf[self.n_ext, 0] = 1.0
+            self._JT_buf[self.n_ext + 1, 1] = 1.0
+        return self._JT_buf
+
+    def reset_warm_start(self):
+        """Forget the previous roots (the next evaluation starts cold): at the start of a solve."""
+        self._rho_prev = None
+        self._c_warm = False
+        self._cstate = None
 
     # -- packing
     def pack(self, ex: Extrinsics, intr) -> np.ndarray:
@@ -354,8 +396,52 @@ class _Problem:
     def residual(self, x):
         """Residuals (2n,) (model - measured: all u, then all v; rows sorted by target) at
         ``x``; keeps the state for :meth:`jacobian_t`. Returns an internal buffer."""
+        if self.kernel == "c":
+            if self._cstate is None or self._cstate[0] != x.tobytes():
+                self._evaluate_c(x, jac=False)
+            return self._res.reshape(-1)
+        return self._residual_numpy(x)
+
+    def jacobian_t(self, x):
+        """J^T (P, 2n) at ``x`` (after or without ``residual(x)``). Returns an internal buffer."""
+        if self.kernel == "c":
+            if self._cstate is None or not self._cstate[1] or self._cstate[0] != x.tobytes():
+                self._evaluate_c(x, jac=True)
+            return self._Jc.T
+        return self._jacobian_t_numpy(x)
+
+    def _evaluate_c(self, x, jac: bool):
+        """Residuals (and J) at ``x`` by the compiled kernel, into the residual buffer of the
+        numpy reference and J (2n, P). The polynomial root starts from the previous evaluation's
+        roots when the kernel can certify theta(rho) increasing up to 1.25 x their maximum
+        (+ 1 px) and every ray lies below that point's field angle; otherwise from the exact
+        branch end (as the numpy reference). A Jacobian right after the residual at the same
+        ``x`` reuses its roots and branch end."""
+        x = np.ascontiguousarray(x, float)
+        key = x.tobytes()
+        same = self._cstate is not None and self._cstate[0] == key
+        rho_end = self._cstate[2] if same else -1.0
+        pscale = None if self.kind == "ideal" else self._pscale_t
+        geo = self.geo
+        J = self._Jc if jac else None
+        args = [x, self.z1, self.K, self.form == "correct", geo.RpbT, geo.bounds_f, geo.uv_t,
+                pscale, self._rho_max, rho_end, self._rho_c, self._c_warm or same, same,
+                self._res, J]
+        status, n_clamped, n_bad, rho_end = _kernel.evaluate(*args)
+        if status != 0:                      # cold, or the certified bound does not suffice
+            a = (x[self.n_ext + 4:] * self._pscale).tolist()
+            args[9] = branch_end(np.array([a[0], 0.0] + a[1:]), self._rho_max)
+            status, n_clamped, n_bad, rho_end = _kernel.evaluate(*args)
+        self._c_warm = pscale is not None
+        self.all_imaged = n_clamped == 0 and n_bad == 0
+        self._cstate = (key, jac, rho_end)
+        self._state = None                        # the buffers now hold the kernel's results
+
+    def _residual_numpy(self, x):
+        """The numpy reference of :meth:`residual` (keeps the state for the Jacobian)."""
         if self._state is not None and np.array_equal(self._state[0], x):
             return self._res.reshape(-1)
+        self._cstate = None                       # the buffers now hold the numpy results
         o = self._o
         al, be, ph = x[o:o + 3]
         t = x[o + 3:o + 6]
@@ -407,11 +493,11 @@ class _Problem:
                        up, vp, k, s, c_full, bad)
         return out
 
-    def jacobian_t(self, x):
-        """J^T (P, 2n) at ``x`` from the state of ``residual(x)`` (evaluated first when it is not
-        the latest call). Returns an internal buffer."""
+    def _jacobian_t_numpy(self, x):
+        """The numpy reference of :meth:`jacobian_t`: J^T from the state of the numpy residual at
+        ``x`` (evaluated first when it is not the latest call)."""
         if self._state is None or not np.array_equal(self._state[0], x):
-            self.residual(x)
+            self._residual_numpy(x)
         (_, Ry, Rx, Rz, RxRz, Rcp, Y, Xc, r, theta, inv_r, cx, sy, rho, up, vp, k, s, c_full,
          bad) = self._state
         o, JT, ni = self._o, self._JT, self.n_ext
@@ -477,7 +563,7 @@ class _Problem:
 
     def field_angles(self, x):
         """Field angles (rad) of the rows' camera-frame points at ``x`` (internal row order)."""
-        self.residual(x)
+        self._residual_numpy(x)
         return self._state[9].copy()
 
     def residual_px(self, x):
@@ -509,6 +595,7 @@ class _Problem:
         r = self.residual(x).copy()
         J = self.jacobian_t(x).T.copy()
         inv = self.geo.inverse
+        self._residual_numpy(x)
         Xc = self._state[7].T[inv].copy()
         return r, J, Xc, r.reshape(2, -1).T[inv] + np.asarray(self.obs.uv, float)
 
@@ -516,9 +603,7 @@ class _Problem:
         return self.residual(x).copy()      # copies: MINPACK works on its arrays in place
 
     def jac(self, x):
-        if self._state is None or not np.array_equal(self._state[0], x):
-            self.residual(x)
-        r = self._res.reshape(-1)
+        r = self.residual(x)
         self.jac_costs.append(float(r @ r))
         return self.jacobian_t(x).T.copy()
 
@@ -582,7 +667,7 @@ def _solve(prob: _Problem, x0, opt: CalibrationOptions, loss=None, f_scale=1.0):
     'trf'; always for a robust loss or a finite-difference Jacobian). Returns (result with x,
     success, message, nfev, njev; cost at every accepted iterate)."""
     prob.jac_costs = []
-    prob._rho_prev = None
+    prob.reset_warm_start()
     analytic = opt.jacobian == "analytic"
     if loss is None and analytic and opt.method == "dense":
         res = levenberg_marquardt(prob.residual, prob.jacobian_t, x0, ftol=opt.ftol,
@@ -643,12 +728,14 @@ def check_observations(obs: Observations, n_targets: int, order: int) -> None:
 
 
 def _check_rank(prob: _Problem, x, what: str):
-    J = prob.jacobian_t(x).T
-    norms = np.linalg.norm(J, axis=0)
-    if np.any(norms == 0) or not np.all(np.isfinite(J)):
+    JT = prob.jacobian_t(x)
+    A = JT @ JT.T
+    d = A.diagonal()
+    if not np.all(np.isfinite(A)) or np.any(d <= 0):
         raise InputError(f"degenerate pose set: some parameters are not observed ({what})",
                          field="pose", value=len(np.unique(prob.obs.pose)))
-    ev = np.linalg.eigvalsh((J / norms).T @ (J / norms))
+    inv = 1.0 / np.sqrt(d)                       # the column-normalised J's normal matrix
+    ev = np.linalg.eigvalsh(A * inv[:, None] * inv[None, :])
     sv = np.sqrt(np.clip(ev[::-1], 0.0, None))
     if sv[-1] < 1e-9 * sv[0]:
         raise InputError(f"degenerate pose set: the parameters are not determined ({what}, "
@@ -738,6 +825,8 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
         raise InputError(f"must be one of {ROBUST_LOSSES}", field="robust_loss", value=opt.robust_loss)
     if opt.jacobian not in JACOBIANS:
         raise InputError(f"must be one of {JACOBIANS}", field="jacobian", value=opt.jacobian)
+    if opt.kernel not in KERNELS:
+        raise InputError(f"must be one of {KERNELS}", field="kernel", value=opt.kernel)
     if opt.method not in METHODS:
         raise InputError(f"must be one of {METHODS}", field="method", value=opt.method)
     if opt.order < 2:
@@ -758,7 +847,8 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
 
     # step 1: ideal model
     geo = _Geometry(observations, K, opt.axis_order)
-    p1 = _Problem(observations, K, opt.offset_form, opt.fixed_z1, "ideal", opt.order, W, H, geo)
+    p1 = _Problem(observations, K, opt.offset_form, opt.fixed_z1, "ideal", opt.order, W, H, geo,
+                  opt.axis_order, opt.kernel)
     x1 = p1.pack(ex0, EquidistantModel(guess.u0, guess.v0, guess.f_px, W, H))
     _check_rank(p1, _generic_point(p1, x1), "step 1")
     loss = opt.robust_loss
@@ -772,7 +862,7 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
     # step 3: full model
     def step3(obs, ex_start, intr_start, geometry=None):
         p3 = _Problem(obs, K, opt.offset_form, opt.fixed_z1, "poly", opt.order, W, H, geometry,
-                      opt.axis_order)
+                      opt.axis_order, opt.kernel)
         x3 = p3.pack(ex_start, intr_start)
         return p3, x3
 

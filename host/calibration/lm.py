@@ -65,10 +65,12 @@ class LMResult:
 def _solve_damped(As, gs, lam):
     """p = -(As + lam I)^-1 gs by Cholesky; returns (p, lower factor) or (None, None)."""
     M = As.copy()
-    M.flat[:: len(M) + 1] += lam
-    c, p, info = dposv(M, -gs, lower=1)
-    if info != 0 or not np.isfinite(p.sum()):
+    if lam != 0.0:
+        M.flat[:: len(M) + 1] += lam
+    c, p, info = dposv(M, gs, lower=1, overwrite_a=1)
+    if info != 0 or not math.isfinite(p.sum()):
         return None, None
+    p *= -1.0
     return p, c
 
 
@@ -136,19 +138,25 @@ def levenberg_marquardt(residual, jacobian_t, x0, ftol=1e-12, xtol=1e-12, gtol=1
         njev += 1
         A = JT @ JT.T
         g = JT @ r
-        col = np.sqrt(np.diag(A))
-        if not np.isfinite(col.sum() + g.sum()):
+        col = np.sqrt(A.diagonal())
+        if not math.isfinite(float(col.sum()) + float(g.sum())):
             return LMResult(x, 0.5 * cost, "nonfinite", False, nfev, njev, history)
         # gtol: cosine between the residual vector and every Jacobian column (MINPACK; columns
         # that are zero do not count)
-        safe = np.where(col > 0, col, np.inf)
-        if float(np.max(np.abs(g) / safe)) <= gtol * np.sqrt(cost):
+        if float(col.min()) > 0.0:
+            safe = col
+        else:
+            safe = np.where(col > 0, col, np.inf)
+        if float(np.max(np.abs(g) / safe)) <= gtol * math.sqrt(cost):
             return LMResult(x, 0.5 * cost, "gtol", True, nfev, njev, history)
-        diag = np.where(col > 0, col, 1.0) if diag is None else np.maximum(diag, col)
-        As = A / np.outer(diag, diag)
+        if diag is None:
+            diag = np.where(col > 0, col, 1.0)
+        else:
+            np.maximum(diag, col, out=diag)
+        As = A / diag[:, None]
+        As /= diag
         gs = g / diag
-        dx = diag * x
-        xnorm = math.sqrt(float(dx @ dx))
+        xnorm = float(np.linalg.norm(diag * x))
         if delta is None:
             delta = STEP_BOUND_FACTOR * xnorm if xnorm > 0 else STEP_BOUND_FACTOR
         gauss_newton = _solve_damped(As, gs, 0.0)[0]
@@ -158,23 +166,21 @@ def levenberg_marquardt(residual, jacobian_t, x0, ftol=1e-12, xtol=1e-12, gtol=1
             if first:
                 delta = min(delta, pnorm)
                 first = False
-            h = p / diag
-            x_new = x + h
+            x_new = x + p / diag
             r_new = residual(x_new)
             nfev += 1
             cost_new = float(r_new @ r_new)
             # relative reductions as MINPACK (fnorm^2 = cost)
-            Ap = As @ p
-            jh2 = float(p @ Ap)                                 # |J h|^2
+            jh2 = float(p @ (As @ p))                           # |J h|^2
             lp2 = lam * pnorm * pnorm
             prered = (jh2 + 2.0 * lp2) / cost
             dirder = -(jh2 + lp2) / cost
-            actred = 1.0 - cost_new / cost if np.isfinite(cost_new) and \
+            actred = 1.0 - cost_new / cost if math.isfinite(cost_new) and \
                 cost_new < 100.0 * cost else -1.0
             ratio = actred / prered if prered != 0 else 0.0
             if ratio <= 0.25:                                   # MINPACK's radius update
                 temp = 0.5 if actred >= 0 else 0.5 * dirder / (dirder + 0.5 * actred)
-                if cost_new >= 100.0 * cost or not np.isfinite(cost_new) or temp < 0.1:
+                if cost_new >= 100.0 * cost or not math.isfinite(cost_new) or temp < 0.1:
                     temp = 0.1
                 delta = temp * min(delta, pnorm / 0.1)
                 lam = lam / temp
@@ -185,8 +191,7 @@ def levenberg_marquardt(residual, jacobian_t, x0, ftol=1e-12, xtol=1e-12, gtol=1
             if accepted:
                 x, r, cost = x_new, r_new, cost_new
                 history.append(cost)
-                dx = diag * x
-                xnorm = math.sqrt(float(dx @ dx))
+                xnorm = float(np.linalg.norm(diag * x))
             f_conv = abs(actred) <= ftol and prered <= ftol and 0.5 * ratio <= 1.0
             x_conv = delta <= xtol * xnorm
             if f_conv or x_conv or nfev >= max_nfev or delta <= 1e-300:

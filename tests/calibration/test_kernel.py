@@ -1,0 +1,130 @@
+"""The compiled residual/Jacobian kernel (host/calibration/_kernel.c) against the numpy reference
+(_Problem with kernel="numpy"), and the estimator's results with either kernel.
+
+Skipped as a whole when the extension is not built (setup.py builds it optionally); `make test`
+always builds it, and test_kernel_is_built says so loudly there."""
+import os
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from host.calibration.estimator import (CalibrationOptions, _Problem, calibrate,
+                                        kernel_available)
+from host.calibration.simulation import TABLE2_TRUE_EXTRINSICS, simulate
+from host.errors import InputError
+
+needs_kernel = pytest.mark.skipif(not kernel_available(), reason="compiled kernel not built")
+
+
+def test_kernel_is_built():
+    """The make targets build the extension; a silent fallback to numpy would hide a broken
+    build (the estimator would still be right, but 1.5-2x slower). Outside make (CI=true or
+    IRHS_REQUIRE_KERNEL=1 unset) it is only reported."""
+    if os.environ.get("IRHS_REQUIRE_KERNEL") == "1":
+        assert kernel_available(), "host.calibration._kernel is not built: pip install -e ."
+    elif not kernel_available():
+        pytest.skip("compiled kernel not built (numpy reference in use)")
+
+
+def _pair(kind, form, axis, sigma=1.0, seed=5):
+    obs = simulate(sigma, seed, extrinsics=replace(TABLE2_TRUE_EXTRINSICS, axis_order=axis,
+                                                   offset_form=form))[0]
+    res = calibrate(obs, options=CalibrationOptions(offset_form=form, axis_order=axis,
+                                                    kernel="numpy"))
+    pn = _Problem(obs, 3, form, 10.0, kind, 4, 384, 288, axis_order=axis, kernel="numpy")
+    pc = _Problem(obs, 3, form, 10.0, kind, 4, 384, 288, axis_order=axis, kernel="c")
+    if kind == "ideal":
+        x0 = pn.pack(res.preliminary_extrinsics, res.preliminary_intrinsics)
+    else:
+        x0 = pn.pack(res.extrinsics, res.intrinsics)
+    return pn, pc, x0
+
+
+@needs_kernel
+@pytest.mark.parametrize("kind", ["ideal", "poly"])
+@pytest.mark.parametrize("form", ["printed", "correct"])
+@pytest.mark.parametrize("axis", ["printed", "physical"])
+def test_residual_and_jacobian_agree_with_numpy(kind, form, axis):
+    """At the solution and at perturbed points (warm-started roots, as in a solve): residuals to
+    1e-9 px, Jacobian to 1e-9 relative; also when the points are visited in a different order
+    (cold, then warm from another x)."""
+    pn, pc, x0 = _pair(kind, form, axis)
+    rng = np.random.default_rng(1)
+    for trial in range(12):
+        scale = 0.0 if trial == 0 else 10.0 ** -rng.integers(2, 6)
+        x = x0 + rng.normal(0.0, scale, x0.shape)
+        rn, rc = pn.residual(x).copy(), pc.residual(x).copy()
+        Jn, Jc = pn.jacobian_t(x).copy(), pc.jacobian_t(x).copy()
+        assert np.max(np.abs(rn - rc)) < 1e-9
+        assert np.max(np.abs(Jn - Jc)) < 1e-9 * np.max(np.abs(Jn))
+        assert pn.all_imaged == pc.all_imaged
+    # a Jacobian without the residual first (kernel computes both)
+    x = x0 + 1e-4
+    Jc = pc.jacobian_t(x).copy()
+    assert np.allclose(Jc, pn.jacobian_t(x), rtol=0, atol=1e-9 * np.max(np.abs(Jc)))
+    assert np.allclose(pc.residual(x), pn.residual(x), rtol=0, atol=1e-9)
+
+
+@needs_kernel
+def test_clamped_rays_and_garbage_models_agree():
+    """Far from a solution (printed-order data fitted with the physical order: rays beyond the
+    polynomial's first branch, a0 < 0) both kernels keep residuals finite and agree, including
+    the clamped rays."""
+    obs = simulate(1.0, 5)[0]
+    res = calibrate(obs, options=CalibrationOptions(axis_order="physical", offset_form="correct",
+                                                    kernel="numpy"))
+    pn = _Problem(obs, 3, "correct", 10.0, "poly", 4, 384, 288, axis_order="physical",
+                  kernel="numpy")
+    pc = _Problem(obs, 3, "correct", 10.0, "poly", 4, 384, 288, axis_order="physical",
+                  kernel="c")
+    x = pn.pack(res.extrinsics, res.intrinsics)
+    rn, rc = pn.residual(x).copy(), pc.residual(x).copy()
+    assert np.all(np.isfinite(rc))
+    assert np.max(np.abs(rn - rc)) < 1e-6 * max(1.0, np.max(np.abs(rn)))
+
+
+@needs_kernel
+@pytest.mark.parametrize("sigma,seed", [(0.0, 0), (1.0, 11), (2.0, 12)])
+def test_calibration_same_with_either_kernel(sigma, seed):
+    noisy, clean = simulate(sigma, seed)
+    obs = clean if sigma == 0.0 else noisy
+    a = calibrate(obs, options=CalibrationOptions(kernel="numpy"))
+    b = calibrate(obs, options=CalibrationOptions(kernel="c"))
+    assert a.converged and b.converged
+    assert b.mre_px == pytest.approx(a.mre_px, rel=1e-6, abs=1e-12)
+    if sigma == 0.0:
+        assert np.allclose(b.intrinsics.params, a.intrinsics.params, rtol=1e-9)
+    else:
+        # the gtol stop (3e-4) ends along the nearly flat valleys wherever the path reaches
+        # them: the two stops differ by a small fraction of the parameters' uncertainty
+        for name in ("u0", "v0", "k", "s"):
+            assert abs(getattr(b.intrinsics, name) - getattr(a.intrinsics, name)) \
+                <= 0.05 * a.std[name], name
+
+
+@needs_kernel
+def test_bad_buffers_are_refused():
+    """The kernel checks its buffers' sizes and types (no out-of-bounds access)."""
+    from host.calibration import _kernel
+
+    _pn, pc, x0 = _pair("ideal", "printed", "printed")
+    geo = pc.geo
+    args = [x0, 10.0, 3, False, geo.RpbT, geo.bounds_f, geo.uv_t, None, 1920.0, -1.0, pc._rho_c,
+            False, False, pc._res, None]
+    assert _kernel.evaluate(*args)[0] == 0
+    for i, bad in [(0, x0[:-1]), (4, geo.RpbT[:, :, :-1].copy()), (13, np.empty(5)),
+                   (0, x0.astype(np.float32)), (14, np.empty((3, 3)))]:
+        b = list(args)
+        b[i] = bad
+        with pytest.raises(ValueError):
+            _kernel.evaluate(*b)
+
+
+def test_kernel_option_is_checked():
+    obs = simulate(0.0, 0)[1]
+    with pytest.raises(InputError, match="kernel"):
+        calibrate(obs, options=CalibrationOptions(kernel="fortran"))
+    if not kernel_available():
+        with pytest.raises(InputError, match="not built"):
+            calibrate(obs, options=CalibrationOptions(kernel="c"))
