@@ -90,8 +90,13 @@ class Station:
             raise
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, exc, tb) -> None:
+        deferred = self.close()
+        if exc_type is None:
+            # a Ctrl-C / SIGTERM / SIGHUP that came while the station shut down was deferred
+            # until the safe state was reached; it ends the block now (exit 130 in irhs run)
+            # instead of being lost. An exception already on its way out is not replaced.
+            deferred.raise_received()
 
     def _start(self):
         self.runs_dir.mkdir(parents=True, exist_ok=True)
@@ -127,8 +132,11 @@ class Station:
             raise SafetyError("cannot reach the safe state at start-up: " + "; ".join(problems))
         self.safety.start()
 
-    def close(self) -> None:
-        with deferred_interrupts(self.events.emit):
+    def close(self) -> deferred_interrupts:
+        """Drive the safe state, stop the watchdog, close the drivers, the store and the
+        simulators (if started here). Ctrl-C / SIGTERM / SIGHUP arriving meanwhile are deferred;
+        returns the deferral (its ``received`` signals; ``__exit__`` raises the first)."""
+        with deferred_interrupts(self.events.emit) as deferred:
             if self.safety is not None:
                 self.safety.safe_state("station shut-down")
                 self.safety.stop()
@@ -147,6 +155,7 @@ class Station:
         restore, self._restore_signals = self._restore_signals, None
         if restore is not None:
             restore()
+        return deferred
 
     # ------------------------------------------------------------------------------ units
     def sim_unit_device(self, serial: str) -> str | None:

@@ -433,3 +433,14 @@ class deferred_interrupts:
             signal.signal(s, h)
         return False
 
+    def raise_received(self) -> None:
+        """Raise what the first deferred signal would have raised, now that the safe state is
+        reached: SIGINT -> KeyboardInterrupt, SIGTERM / SIGHUP -> :class:`Terminated`; nothing
+        if none came."""
+        if not self.received:
+            return
+        first = self.received[0]
+        if first == "SIGINT":
+            raise KeyboardInterrupt(f"{first} received while driving the safe state")
+        raise Terminated(first)
+

@@ -2,8 +2,9 @@
 the sweep, SIGTERM and SIGHUP (the operator's terminal or SSH session went away) each end ABORTED
 (exit 130) with the heaters off and the axes stopped on the simulators and a complete record;
 SIGTERM / SIGHUP outside a unit's run (start-up before the first safe state, while a finished
-run's reports render) exit 130 in the safe state instead of being killed by the signal; a bad
-serials file is an input error (exit 2)."""
+run's reports render) exit 130 in the safe state instead of being killed by the signal, and so do
+SIGINT / SIGTERM during the final shut-down (deferred until the safe state); a bad serials file
+is an input error (exit 2)."""
 import json
 import signal
 import subprocess
@@ -35,7 +36,8 @@ def sims(tmp_path_factory):
 
 #: ``irhs run`` with a station hook that sends the process a signal: argv = hook, signal name,
 #: the irhs arguments. ``start-up``: right after the hardware opened, before the station's safe
-#: state; ``reports``: after a unit's run, where its reports render.
+#: state; ``reports``: after a unit's run, where its reports render; ``shut-down``: as the final
+#: ``Station.close`` starts driving the safe state.
 HOOKED_CLI = """
 import os, signal, sys
 import host.station.runner as runner
@@ -47,6 +49,18 @@ if hook == "start-up":
         os.kill(os.getpid(), sig)
         return hw
     runner.open_hardware = open_then_signal
+elif hook == "shut-down":
+    import host.station.safety as safety
+    real = safety.SafetyController.safe_state
+    def signal_then_safe_state(self, reason, *a, **k):
+        if reason == "station shut-down":
+            for sup in self.supplies.values():      # something for this safe state to do
+                sup.set_protection(1, 26.0, 3.0)
+                sup.set_output(1, 5.0, 0.5)
+                sup.output_on(1)
+            os.kill(os.getpid(), sig)
+        return real(self, reason, *a, **k)
+    safety.SafetyController.safe_state = signal_then_safe_state
 else:
     real = runner.Station._reports_of_run
     def reports_then_signal(self, rd):
@@ -131,6 +145,22 @@ def test_signal_while_reports_render_stops_the_batch_safely(sims, tmp_path, sig)
     assert len(dirs) == 1, dirs
     rec = load_record(dirs[0])
     assert rec.dut_id == "IRHS-T-9999" and rec.outcome is Outcome.FAIL
+
+
+@pytest.mark.parametrize("sig,says", [("SIGINT", "interrupted"), ("SIGTERM", "aborted by SIGTERM")])
+def test_signal_during_the_final_close_is_exit_130_after_the_safe_state(sims, tmp_path, sig, says):
+    """A signal while the station shuts down (after the batch, in the final Station.close) is
+    deferred until the safe state is reached, then ends the process with 130 (it was lost: the
+    batch's own exit code, here 1 for the wrong serial's FAIL)."""
+    sims.control.call("reset")
+    runs = tmp_path / "runs"
+    p = _start(sims, runs, "--serial", "IRHS-T-9999", hook=["shut-down", sig])
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130, (p.returncode, err)
+    assert says in err and "Traceback" not in err
+    assert_sim_safe(sims.control)    # the heater the hook switched on: off, despite the signal
+    (rd,) = runs.glob("2*")
+    assert load_record(rd).outcome is Outcome.FAIL          # the run itself is complete
 
 
 def test_bad_serials_file_is_exit_2(sims, tmp_path):
