@@ -321,8 +321,20 @@ class Store:
                                 m.marginal_low, m.marginal_high, int(m.marginal), m.outcome.value))
 
     def add_coefficient_set(self, run_id, serial, result_json: str, result_sha256, mre_px) -> int:
+        """Store a run's uploadable result; returns its id. Idempotent per run: the same result
+        stored again (a resumed run re-makes it from the same journal) keeps its row and id, so
+        an upload recorded before the interruption still refers to it. Another result of the
+        same run replaces the run's earlier sets, except those an upload refers to (what was
+        written to a unit stays in the history)."""
         with self.tx() as db:
-            db.execute("DELETE FROM coefficient_sets WHERE run_id=?", (run_id,))
+            last = db.execute("SELECT id, serial, result_sha256, result_json FROM coefficient_sets "
+                              "WHERE run_id=? ORDER BY id DESC LIMIT 1", (run_id,)).fetchone()
+            if last is not None and (last["serial"], last["result_sha256"], last["result_json"]) \
+                    == (serial, result_sha256, result_json):
+                return int(last["id"])
+            db.execute("DELETE FROM coefficient_sets WHERE run_id=? AND id NOT IN (SELECT "
+                       "coefficient_set_id FROM uploads WHERE coefficient_set_id IS NOT NULL)",
+                       (run_id,))
             cur = db.execute("INSERT INTO coefficient_sets(run_id, serial, created, result_sha256, "
                              "mre_px, result_json) VALUES(?,?,?,?,?,?)",
                              (run_id, serial, now_iso(), result_sha256, mre_px, result_json))

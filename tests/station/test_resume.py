@@ -1,7 +1,10 @@
 """kill -9 of `irhs run` in the middle of the sweep, then `irhs run --resume RUN_ID`: it completes,
 no pose is captured twice, nothing journaled is lost, the result is the fit of exactly the
-journaled observations and equals an uninterrupted run's (within the frame noise). Real
-simulators over the wire (tests/station/simcfg.py), started by the test."""
+journaled observations and equals an uninterrupted run's (within the frame noise). kill -9 after
+the parameter_limits step (before and after the upload), then resume: the coefficient set keeps
+its id and every upload refers to a stored set. Real simulators over the wire
+(tests/station/simcfg.py), started by the test."""
+import hashlib
 import json
 import os
 import signal
@@ -16,6 +19,7 @@ from host.calibration.estimator import calibrate
 from host.calibration.obsio import read_obs_csv
 from host.station.config import load_config
 from host.station.record import Outcome, load_record
+from host.station.store import Store
 from sequences.common import guess_of
 from tests.station.simcfg import small_config
 
@@ -151,3 +155,63 @@ def test_resume_with_fresh_simulators(tmp_path):
     res = json.loads((rd / "result.json").read_text())
     assert res["mre_px"] == pytest.approx(ref.mre_px, abs=1e-12)
     assert rec.upload is not None and rec.upload.readback_equal and rec.upload.committed
+
+
+#: ``irhs run`` that kills itself (SIGKILL, as kill -9) when the engine is about to start step
+#: argv[1]: every earlier step is finished and persisted; argv[2:] are the irhs arguments
+KILL_AT_STEP_CLI = """
+import os, signal, sys
+import host.station.engine as engine
+target, real = sys.argv[1], engine.Engine._run_step
+def run_step(self, step):
+    if step.name == target:
+        os.kill(os.getpid(), signal.SIGKILL)
+    return real(self, step)
+engine.Engine._run_step = run_step
+from host.cli import main
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+@pytest.mark.parametrize("kill_at", ["upload", "verify"])
+def test_coefficient_set_survives_kill_9_after_parameter_limits(sims, tmp_path, kill_at):
+    """kill -9 once parameter_limits stored the coefficient set (at ``upload``: before the
+    upload; at ``verify``: after it, the upload recorded against that set), then --resume, which
+    re-runs the fit and parameter_limits from the journal: the same set, same id, is what the
+    resumed upload refers to, no upload refers to a set that is gone, and the set is the
+    result.json on disk."""
+    sims.control.call("reset")
+    runs = tmp_path / "runs"
+    p = subprocess.Popen([sys.executable, "-c", KILL_AT_STEP_CLI, kill_at, "run", *sims.cli,
+                          "--runs-dir", str(runs), "--sequence", "calibrate", "--serial", SERIAL,
+                          "--operator", "tester", "--quiet"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == -signal.SIGKILL, err
+    (rd,) = runs.glob("2*")
+    rec = load_record(rd)
+    assert rec.outcome is None and rec.step("parameter_limits").data["coefficient_set_stored"]
+    db = Store(runs / "station.sqlite", readonly=True)
+    try:
+        before = db.coefficient_set(rd.name)["id"]
+        ups = db.uploads_of(SERIAL)
+    finally:
+        db.close()
+    assert [u["coefficient_set_id"] for u in ups] == ([before] if kill_at == "verify" else [])
+
+    r = _irhs(sims, runs, "--resume", rd.name)
+    out, err = r.communicate(timeout=180)
+    assert r.returncode == 0, err + out
+    rec = load_record(rd)
+    assert rec.outcome is Outcome.PASS and rec.resumed == 1
+    db = Store(runs / "station.sqlite", readonly=True)
+    try:
+        sets = db.coefficient_sets_of(SERIAL)
+        ups = db.uploads_of(SERIAL)
+    finally:
+        db.close()
+    assert [(c["id"], c["run_id"]) for c in sets] == [(before, rd.name)]
+    assert sets[0]["result_sha256"] == hashlib.sha256((rd / "result.json").read_bytes()).hexdigest()
+    assert len(ups) == (2 if kill_at == "verify" else 1)
+    assert all(u["coefficient_set_id"] == before for u in ups)
+    assert ups[-1]["block_sha256"] == rec.upload.block_sha256

@@ -94,3 +94,26 @@ def test_history_cli_errors(tmp_path):
     r = subprocess.run([sys.executable, "-m", "host.cli", "history", "SN1", "--database",
                         str(tmp_path / "db.sqlite"), "--json"], capture_output=True, text=True)
     assert r.returncode == 0 and '"outcome": "PASS"' in r.stdout
+
+
+def test_coefficient_set_is_kept_when_a_resumed_run_stores_it_again(tmp_path):
+    """The same result of a run stored again (a resume re-runs parameter_limits) keeps its id;
+    another result of the run replaces the earlier set unless an upload refers to it."""
+    from types import SimpleNamespace
+
+    s = Store(tmp_path / "db.sqlite")
+    try:
+        first = s.add_coefficient_set("R1", "SN1", '{"u0": 1}', "aa", 0.01)
+        assert s.add_coefficient_set("R1", "SN1", '{"u0": 1}', "aa", 0.01) == first
+        assert [r["id"] for r in s.coefficient_sets_of("SN1")] == [first]
+        up = SimpleNamespace(block_sha256="b", block_crc32=1, slot="A", sequence=1,
+                             readback_equal=True, committed=True, time=now_iso())
+        s.add_upload("SN1", "R1", first, up, "S", "op")
+        other = s.add_coefficient_set("R1", "SN1", '{"u0": 2}', "bb", 0.02)
+        assert other != first
+        assert [r["id"] for r in s.coefficient_sets_of("SN1")] == [first, other]  # uploaded: kept
+        assert s.coefficient_set("R1")["id"] == other
+        third = s.add_coefficient_set("R1", "SN1", '{"u0": 3}', "cc", 0.03)
+        assert [r["id"] for r in s.coefficient_sets_of("SN1")] == [first, third]  # never uploaded
+    finally:
+        s.close()
