@@ -24,22 +24,43 @@ from sequences import common
 NAME = "upload"
 
 
-#: size of the block's ``run_id`` field (char[32], firmware/PROTOCOL.md)
+#: sizes of the block's ``run_id`` and ``station_sw_version`` fields (char[32], char[16],
+#: firmware/PROTOCOL.md section 3: printable ASCII 0x20..0x7E, NUL-padded)
 BLOCK_RUN_ID_CHARS = 32
+BLOCK_SW_VERSION_CHARS = 16
 _STAMP_CHARS = 16            # new_run_id's UTC stamp, ``20261212T081743Z``
+_SW_VERSION_HEAD_CHARS = 7   # a too-long version keeps 7 characters + '#' + 8 hex digits
+
+
+def block_text(text: str, size: int, head_chars: int) -> str:
+    """``text`` as a block string field of ``size`` characters stores it, never silently cut:
+    the text itself when it fits and is printable ASCII (PROTOCOL.md's string rule), else its
+    first ``head_chars`` characters (non-ASCII as ``?``) + ``#`` + the first
+    ``size - head_chars - 1`` hex digits of its sha256, which tell one long text from another.
+    Deterministic: the same text always gives the same field."""
+    if len(text) <= size and all(0x20 <= ord(c) <= 0x7E for c in text):
+        return text
+    digest = hashlib.sha256(text.encode("utf-8")).hexdigest()
+    head = "".join(c if 0x20 <= ord(c) <= 0x7E else "?" for c in text[:head_chars])
+    return f"{head}#{digest[:size - head_chars - 1]}"
 
 
 def block_run_id(run_id: str) -> str:
-    """The run id as the unit's block stores it: the run id itself when it fits the 32-character
-    field, else its first 16 characters (the UTC stamp of ``new_run_id``) + ``#`` + the first 15
-    hex digits of its sha256. Never a silent cut (a cut run id loses its random suffix and, with
-    a long serial, part of the serial); :func:`full_run_id` maps it back via the station
-    database. Deterministic: the same run id always gives the same block run id."""
-    if len(run_id) <= BLOCK_RUN_ID_CHARS and run_id.isascii() and run_id.isprintable():
-        return run_id
-    digest = hashlib.sha256(run_id.encode("utf-8")).hexdigest()
-    head = run_id[:_STAMP_CHARS].encode("ascii", "replace").decode("ascii")
-    return f"{head}#{digest[:BLOCK_RUN_ID_CHARS - _STAMP_CHARS - 1]}"
+    """The run id as the unit's block stores it (:func:`block_text`): the run id itself when it
+    fits the 32-character field, else its first 16 characters (the UTC stamp of ``new_run_id``)
+    + ``#`` + 15 hex digits of its sha256. Never a silent cut (a cut run id loses its random
+    suffix and, with a long serial, part of the serial); :func:`full_run_id` maps it back via
+    the station database."""
+    return block_text(run_id, BLOCK_RUN_ID_CHARS, _STAMP_CHARS)
+
+
+def block_sw_version(version: str) -> str:
+    """The station software version as the block's 16-character ``station_sw_version`` stores
+    it (:func:`block_text`): the version itself when it fits (a release, ``0.1.0``), else 7
+    characters + ``#`` + 8 hex digits of its sha256 (a long development version such as
+    ``0.1.0.dev12+g219d4a6.d20261212``). The full version is in the run's record
+    (``station_software_version``), which the block's run id leads to."""
+    return block_text(version, BLOCK_SW_VERSION_CHARS, _SW_VERSION_HEAD_CHARS)
 
 
 def full_run_id(store, serial: str, stored: str) -> str | None:
@@ -63,12 +84,17 @@ def block_for_result(ctx, res_or_model, mre_px: float | None = None) -> bytes:
         ctx.emit("info", f"run id {ctx.record.run_id!r} is longer than the block's "
                  f"{BLOCK_RUN_ID_CHARS}-character field: the block carries {rid!r} (stamp + "
                  f"sha256 of the run id)")
+    version = block_sw_version(__version__)
+    if version != __version__:
+        ctx.emit("info", f"station software version {__version__!r} does not fit the block's "
+                 f"{BLOCK_SW_VERSION_CHARS}-character field: the block carries {version!r} "
+                 f"(head + sha256 of the version; the full one is in the run's record)")
     if ctx.step is not None:
         ctx.step.data["block_run_id"] = rid
+        ctx.step.data["block_sw_version"] = version
     meta = paramblock.CalibrationMeta(calib_time_unix_s=int(time.time()),
                                       station_id=ctx.record.station_id,   # <= 16 (config)
-                                      run_id=rid, mre_px=mre,
-                                      station_sw_version=__version__[:16])
+                                      run_id=rid, mre_px=mre, station_sw_version=version)
     return paramblock.encode(ctx.record.dut_id, model, meta)
 
 

@@ -7,8 +7,10 @@ slcan/ISO-TP/UDS running the firmware library; the small plan of tests/station/s
 * ``--sequence upload --result RUN`` refuses a result from a run that did not PASS, whose stored
   text no longer matches its recorded sha256, or outside the config's parameter limits;
 * a verification FAIL after the commit says loudly that the unit holds the failed block;
-* the unit's block carries a run id that maps back to exactly one run (never a silent cut);
+* the unit's block carries a run id that maps back to exactly one run and a software version
+  (never a silent cut);
 * EOL compares the block's image size with the sensor's."""
+import hashlib
 import sqlite3
 from types import SimpleNamespace
 
@@ -22,7 +24,8 @@ from host.station.engine import Engine, StepContext, StepFailed
 from host.station.record import Outcome, StepRecord, load_record, now_iso
 from host.station.store import Store, new_run_id
 from sequences.eol import step_read_block
-from sequences.upload import BLOCK_RUN_ID_CHARS, block_run_id, full_run_id
+from sequences.upload import (BLOCK_RUN_ID_CHARS, BLOCK_SW_VERSION_CHARS, block_for_result,
+                              block_run_id, block_sw_version, full_run_id)
 from tests.station.simcfg import small_config
 from tests.station.simrig import assert_sim_safe
 
@@ -45,6 +48,34 @@ def test_block_run_id_fits_is_unique_and_never_a_cut():
     assert block_run_id(a) == ids[0]                        # deterministic
     # the station's own ids fit the block whole (the long ids above stand for older/foreign ones)
     assert len(new_run_id("IRHS-T-0001")) <= BLOCK_RUN_ID_CHARS
+
+
+@pytest.mark.parametrize("version", ["0.1.0", "0.1.0.dev12+g219d4a6.d20261212",
+                                     "0.1.0.dev12+g219d4a6.d20261213", "16-chars-exactly"])
+def test_block_sw_version_is_never_cut_silently(monkeypatch, version):
+    """The block's 16-character station_sw_version field: a version that fits is stored as it
+    is; a longer one (a development build) as head + '#' + sha256 digits, announced in the
+    events and the step data, and two long versions alike in their first 16 characters stay
+    apart (a cut to 16 made them equal). The block passes the firmware's string rule."""
+    import host
+
+    monkeypatch.setattr(host, "__version__", version)
+    events = []
+    ctx = SimpleNamespace(record=SimpleNamespace(run_id="20261212T081743Z-0a1b2c3d", dut_id=UNIT1,
+                                                 station_id="ST-1"),
+                          step=SimpleNamespace(data={}), emit=lambda *a, **k: events.append(a))
+    model = ScaramuzzaModel(193.0, 146.0, 1.0, 0.0, (136.9, -0.0027, 2.43e-6, -1.98e-8))
+    got = paramblock.decode(block_for_result(ctx, model, 0.01)).meta.station_sw_version
+    assert got == ctx.step.data["block_sw_version"] == block_sw_version(version)
+    assert len(got) <= BLOCK_SW_VERSION_CHARS
+    if len(version) <= BLOCK_SW_VERSION_CHARS:
+        assert got == version and not events
+    else:
+        assert got != version[:16] and got.startswith(version[:7] + "#")
+        assert got == version[:7] + "#" + hashlib.sha256(version.encode()).hexdigest()[:8]
+        assert any(version in e[1] and got in e[1] for e in events)
+    other = "0.1.0.dev12+g219d4a6.d20261213"
+    assert block_sw_version(other) != block_sw_version("0.1.0.dev12+g219d4a6.d20261212")
 
 
 def test_full_run_id_finds_the_one_run(tmp_path):
