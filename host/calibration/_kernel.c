@@ -17,6 +17,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <stdlib.h>
 #include <string.h>
 
 #define MAX_COEF 32
@@ -110,6 +111,7 @@ static double solve_root(const double *c, int nc, double z, double r, double sta
     return rho;
 }
 
+/* ------------------------------------------------------------------------------ the problem */
 typedef struct {
     Py_buffer b;
     int held;
@@ -135,6 +137,85 @@ static void release(buf_t *bufs, int count) {
         if (bufs[i].held) PyBuffer_Release(&bufs[i].b);
 }
 
+#define MAX_TARGETS 1000
+
+/* What every evaluation of one problem shares (the buffers belong to the caller). */
+typedef struct {
+    Py_ssize_t n;                  /* points */
+    int K, correct, poly, npsc, nx, n_ext, o;
+    double z1, rho_limit;
+    double psc[MAX_COEF];
+    const double *RpbT, *uv;
+    double *rho_buf;
+    long bounds[MAX_TARGETS + 1];
+    int col_target[3 * MAX_TARGETS], col_comp[3 * MAX_TARGETS];
+    buf_t bufs[4];                 /* RpbT, bounds, uv_t, rho */
+} problem_t;
+
+/* Fill ``P`` from (z1, n_targets, correct, RpbT, bounds, uv_t, pscale, rho_limit, rho). */
+static int parse_problem(problem_t *P, double z1, int K, int correct, PyObject *oR, PyObject *ob,
+                         PyObject *ouv, PyObject *opsc, double rho_limit, PyObject *orho) {
+    memset(P->bufs, 0, sizeof P->bufs);
+    if (K < 1 || K > MAX_TARGETS) {
+        PyErr_SetString(PyExc_ValueError, "n_targets out of range");
+        return 0;
+    }
+    P->K = K;
+    P->correct = correct;
+    P->z1 = z1;
+    P->rho_limit = rho_limit;
+    P->poly = opsc != Py_None;
+    P->npsc = 0;
+    if (P->poly) {
+        PyObject *seq = PySequence_Fast(opsc, "pscale must be a sequence");
+        if (!seq) return 0;
+        P->npsc = (int)PySequence_Fast_GET_SIZE(seq);
+        if (P->npsc < 1 || P->npsc > MAX_COEF - 1) {
+            Py_DECREF(seq);
+            PyErr_SetString(PyExc_ValueError, "pscale: 1 to 31 coefficients");
+            return 0;
+        }
+        for (int i = 0; i < P->npsc; i++)
+            P->psc[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq, i));
+        Py_DECREF(seq);
+        if (PyErr_Occurred()) return 0;
+    }
+    P->o = 3 * K - 1;
+    P->n_ext = 3 * K - 1 + 6;
+    P->nx = P->n_ext + (P->poly ? 4 + P->npsc : 3);   /* u0 v0 k s b0 b2..bN  /  u0 v0 f */
+    Py_buffer uvb;
+    if (PyObject_GetBuffer(ouv, &uvb, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return 0;
+    P->n = uvb.len / 16;
+    PyBuffer_Release(&uvb);
+    Py_ssize_t n = P->n;
+    if (!get_buf(oR, &P->bufs[0], 0, 9 * n, "RpbT") || !get_buf(ob, &P->bufs[1], 0, K + 1, "bounds") ||
+        !get_buf(ouv, &P->bufs[2], 0, 2 * n, "uv_t") || !get_buf(orho, &P->bufs[3], 1, n, "rho"))
+        return 0;
+    if (!P->bufs[0].held || !P->bufs[1].held || !P->bufs[2].held || !P->bufs[3].held) {
+        PyErr_SetString(PyExc_ValueError, "RpbT, bounds, uv_t and rho are required");
+        return 0;
+    }
+    P->RpbT = P->bufs[0].b.buf;
+    P->uv = P->bufs[2].b.buf;
+    P->rho_buf = P->bufs[3].b.buf;
+    const double *bnd = P->bufs[1].b.buf;
+    for (int kk = 0; kk <= K; kk++) P->bounds[kk] = (long)bnd[kk];
+    for (int kk = 0; kk < K; kk++)
+        if (P->bounds[kk] > P->bounds[kk + 1]) P->bounds[K] = -1;
+    if (P->bounds[0] != 0 || P->bounds[K] != n) {
+        PyErr_SetString(PyExc_ValueError, "bounds must cover the rows in order");
+        return 0;
+    }
+    for (int f = 0, col = 0; f < 3 * K; f++) {    /* free target column -> (target, x/y/z) */
+        if (f == 2) continue;
+        P->col_target[col] = f / 3;
+        P->col_comp[col++] = f % 3;
+    }
+    return 1;
+}
+
+static void release_problem(problem_t *P) { release(P->bufs, 4); }
+
 /* theta(rho) = atan2(rho, P(rho)) is certainly increasing on [0, rho_hi]: d theta / d rho has the
  * sign of Q(rho) = sum (1 - i) c_i rho^i, and Q >= q_0 + (its negative terms at rho_hi) > 0
  * (a cheap sufficient test; the estimator's _increasing_up_to) */
@@ -147,72 +228,23 @@ static int increasing_up_to(const double *c, int nc, double rho_hi) {
     return c[0] > 0.0 && low > 0.0;
 }
 
-PyDoc_STRVAR(evaluate_doc,
-"evaluate(x, z1, n_targets, correct, RpbT, bounds, uv_t, pscale, rho_limit, rho_end, rho, warm,\n"
-"         roots_exact, res, J) -> (status, n_clamped, n_bad, rho_end_used)\n\n"
-"Residuals into ``res`` (2n) and, when ``J`` is not None, J (2n, P) row-major into ``J`` at ``x``.\n"
-"``pscale`` None: the ideal model; else the polynomial model, ``pscale`` (a tuple) = da_i/db_i for\n"
-"a0, a2..aN. ``rho`` (n) holds the roots: the warm start when ``warm`` and the result on return\n"
-"(``roots_exact``: they are the roots at this ``x`` from the previous call, used as they are).\n"
-"``rho_end`` > 0: the end of the first increasing branch of theta(rho) (rays past it are clamped\n"
-"to it); <= 0: a warm call certifies theta(rho) increasing up to 1.25 x the previous roots'\n"
-"maximum + 1 px (below ``rho_limit``) and uses that; status 2 when it cannot (or the call is\n"
-"cold), status 1 when a ray lies past it: nothing is written then, call again with the exact\n"
-"branch end. ``bounds`` (K + 1 floats): row ranges of the targets. Status 0: done.");
-
-static PyObject *evaluate(PyObject *self, PyObject *args) {
-    PyObject *ox, *oR, *ob, *ouv, *opsc, *orho, *ores, *oJT;
-    double z1, rho_limit, rho_end;
-    int K, correct, warm, roots_exact;
-    if (!PyArg_ParseTuple(args, "OdipOOOOddOppOO", &ox, &z1, &K, &correct, &oR, &ob, &ouv, &opsc,
-                          &rho_limit, &rho_end, &orho, &warm, &roots_exact, &ores, &oJT))
-        return NULL;
+/* Residuals (and J when ``JT`` is not NULL) at ``x``. ``rho_end`` > 0: the branch end; <= 0:
+ * certify one from the previous roots (see evaluate's doc). Returns the status (0 done; 1 a ray
+ * past the certified bound; 2 no bound certified); the branch end used in *rho_end_out. */
+static int eval_core(const problem_t *P, const double *x, double rho_end, int warm, int roots_exact,
+                     double *res, double *JT, double *rho_end_out, int *n_clamped_out,
+                     int *n_bad_out) {
+    const Py_ssize_t n = P->n;
+    const int K = P->K, correct = P->correct, poly = P->poly, npsc = P->npsc, nx = P->nx;
+    const int n_ext = P->n_ext, o = P->o;
+    const double *RpbT = P->RpbT, *uv = P->uv, *psc = P->psc;
+    const int *col_target = P->col_target, *col_comp = P->col_comp;
+    double *rho_buf = P->rho_buf;
     roots_exact = roots_exact && warm && rho_end > 0.0;
-    if (K < 1 || K > 1000) {
-        PyErr_SetString(PyExc_ValueError, "n_targets out of range");
-        return NULL;
-    }
-    int poly = opsc != Py_None;
-    double c[MAX_COEF], psc[MAX_COEF];
-    int nc = 0, npsc = 0;
-    if (poly) {
-        PyObject *seq = PySequence_Fast(opsc, "pscale must be a sequence");
-        if (!seq) return NULL;
-        npsc = (int)PySequence_Fast_GET_SIZE(seq);
-        if (npsc < 1 || npsc > MAX_COEF - 1) {
-            Py_DECREF(seq);
-            PyErr_SetString(PyExc_ValueError, "pscale: 1 to 31 coefficients");
-            return NULL;
-        }
-        for (int i = 0; i < npsc; i++) psc[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq, i));
-        Py_DECREF(seq);
-        if (PyErr_Occurred()) return NULL;
-        nc = npsc + 1;                                 /* a0, 0, a2..aN */
-    }
-    const int n_ext = 3 * K - 1 + 6;
-    const int n_int = poly ? 4 + npsc : 3;             /* u0 v0 k s b0 b2..bN  /  u0 v0 f */
-    const int nx = n_ext + n_int;
-    buf_t bufs[7];
-    memset(bufs, 0, sizeof bufs);
-    Py_buffer uvb;
-    if (PyObject_GetBuffer(ouv, &uvb, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return NULL;
-    Py_ssize_t n = uvb.len / 16;
-    PyBuffer_Release(&uvb);
-    if (!get_buf(ox, &bufs[0], 0, nx, "x") || !get_buf(oR, &bufs[1], 0, 9 * n, "RpbT") ||
-        !get_buf(ob, &bufs[2], 0, K + 1, "bounds") || !get_buf(ouv, &bufs[3], 0, 2 * n, "uv_t") ||
-        !get_buf(orho, &bufs[4], 1, n, "rho") || !get_buf(ores, &bufs[5], 1, 2 * n, "res") ||
-        !get_buf(oJT, &bufs[6], 1, (Py_ssize_t)nx * 2 * n, "JT")) {
-        release(bufs, 7);
-        return NULL;
-    }
-    const double *x = bufs[0].b.buf, *RpbT = bufs[1].b.buf, *bnd = bufs[2].b.buf,
-                 *uv = bufs[3].b.buf;
-    double *rho_buf = bufs[4].b.buf, *res = bufs[5].b.buf;
-    double *JT = bufs[6].held ? bufs[6].b.buf : NULL;
-
-    const int o = 3 * K - 1;
-    double tg[3 * 1000];
-    for (int f = 0, col = 0; f < 3 * K; f++) tg[f] = (f == 2) ? z1 : x[col++];
+    const int nc = poly ? npsc + 1 : 0;                  /* a0, 0, a2..aN */
+    double c[MAX_COEF];
+    double tg[3 * MAX_TARGETS];
+    for (int f = 0, col = 0; f < 3 * K; f++) tg[f] = (f == 2) ? P->z1 : x[col++];
     const double al = x[o], be = x[o + 1], ph = x[o + 2];
     const double *t = x + o + 3;
     const double *ip = x + n_ext;
@@ -229,6 +261,8 @@ static PyObject *evaluate(PyObject *self, PyObject *args) {
     mul3(Rcp, KZ, dR[2]);                       /* d Rcp / d phi   = Ry Rx Rz Kz */
     int exact = 1;
     double th_end = 0.0;
+    *rho_end_out = rho_end;
+    *n_clamped_out = *n_bad_out = 0;
     if (poly) {
         c[0] = ip[4] * psc[0];
         c[1] = 0.0;
@@ -237,10 +271,7 @@ static PyObject *evaluate(PyObject *self, PyObject *args) {
             double rmax = 0.0;
             for (Py_ssize_t i = 0; i < n; i++) if (rho_buf[i] > rmax) rmax = rho_buf[i];
             double rho_hi = 1.25 * rmax + 1.0;
-            if (!warm || !(rho_hi < rho_limit) || !increasing_up_to(c, nc, rho_hi)) {
-                release(bufs, 7);
-                return Py_BuildValue("iiid", 2, 0, 0, 0.0);
-            }
+            if (!warm || !(rho_hi < P->rho_limit) || !increasing_up_to(c, nc, rho_hi)) return 2;
             rho_end = rho_hi;
             exact = 0;
         }
@@ -248,29 +279,14 @@ static PyObject *evaluate(PyObject *self, PyObject *args) {
         horner2(c, nc, rho_end, &P_end, &dP_end);
         th_end = atan2(rho_end, P_end);
     }
+    *rho_end_out = rho_end;
     const double tol = 1e-13 * (1.0 + rho_end);
     const double sin_end = poly ? sin(th_end) : 1.0, cos_end = poly ? cos(th_end) : -1.0;
-    int col_target[3 * 1000], col_comp[3 * 1000];   /* free target column -> (target, x/y/z) */
-    for (int f = 0, col = 0; f < 3 * K; f++) {
-        if (f == 2) continue;
-        col_target[col] = f / 3;
-        col_comp[col++] = f % 3;
-    }
-
-    /* bounds -> target of each row */
-    long bounds[1001];
-    for (int kk = 0; kk <= K; kk++) bounds[kk] = (long)bnd[kk];
-    if (bounds[0] != 0 || bounds[K] != n) {
-        release(bufs, 7);
-        PyErr_SetString(PyExc_ValueError, "bounds must cover the rows");
-        return NULL;
-    }
-
     int status = 0, n_clamped = 0, n_bad = 0;
     for (int pass = (poly && !exact) ? 0 : 1; pass < 2; pass++) {
         for (int kk = 0; kk < K; kk++) {
             const double *tk = tg + 3 * kk;
-            for (long i = bounds[kk]; i < bounds[kk + 1]; i++) {
+            for (long i = P->bounds[kk]; i < P->bounds[kk + 1]; i++) {
                 double XP[3], Y[3], Xc[3];
                 for (int l = 0; l < 3; l++)
                     XP[l] = RpbT[(3 * l) * n + i] * tk[0] + RpbT[(3 * l + 1) * n + i] * tk[1] +
@@ -386,18 +402,498 @@ static PyObject *evaluate(PyObject *self, PyObject *args) {
         }
     }
 done:
-    release(bufs, 7);
-    return Py_BuildValue("iiid", status, n_clamped, n_bad, rho_end);
+    *n_clamped_out = n_clamped;
+    *n_bad_out = n_bad;
+    return status;
+}
+
+PyDoc_STRVAR(evaluate_doc,
+"evaluate(x, z1, n_targets, correct, RpbT, bounds, uv_t, pscale, rho_limit, rho, rho_end, warm,\n"
+"         roots_exact, res, J) -> (status, n_clamped, n_bad, rho_end_used)\n\n"
+"Residuals into ``res`` (2n) and, when ``J`` is not None, J (2n, P) row-major into ``J`` at ``x``.\n"
+"``pscale`` None: the ideal model; else the polynomial model, ``pscale`` (a tuple) = da_i/db_i for\n"
+"a0, a2..aN. ``rho`` (n) holds the roots: the warm start when ``warm`` and the result on return\n"
+"(``roots_exact``: they are the roots at this ``x`` from the previous call, used as they are).\n"
+"``rho_end`` > 0: the end of the first increasing branch of theta(rho) (rays past it are clamped\n"
+"to it); <= 0: a warm call certifies theta(rho) increasing up to 1.25 x the previous roots'\n"
+"maximum + 1 px (below ``rho_limit``) and uses that; status 2 when it cannot (or the call is\n"
+"cold), status 1 when a ray lies past it: nothing is written then, call again with the exact\n"
+"branch end. ``bounds`` (K + 1 floats): row ranges of the targets. Status 0: done.");
+
+static PyObject *evaluate(PyObject *self, PyObject *args) {
+    PyObject *ox, *oR, *ob, *ouv, *opsc, *orho, *ores, *oJT;
+    double z1, rho_limit, rho_end;
+    int K, correct, warm, roots_exact;
+    if (!PyArg_ParseTuple(args, "OdipOOOOdOdppOO", &ox, &z1, &K, &correct, &oR, &ob, &ouv, &opsc,
+                          &rho_limit, &orho, &rho_end, &warm, &roots_exact, &ores, &oJT))
+        return NULL;
+    problem_t *P = PyMem_Malloc(sizeof(problem_t));
+    if (!P) return PyErr_NoMemory();
+    buf_t bufs[3];
+    memset(bufs, 0, sizeof bufs);
+    PyObject *out = NULL;
+    if (parse_problem(P, z1, K, correct, oR, ob, ouv, opsc, rho_limit, orho) &&
+        get_buf(ox, &bufs[0], 0, P->nx, "x") && get_buf(ores, &bufs[1], 1, 2 * P->n, "res") &&
+        get_buf(oJT, &bufs[2], 1, (Py_ssize_t)P->nx * 2 * P->n, "J")) {
+        if (!bufs[0].held || !bufs[1].held) {
+            PyErr_SetString(PyExc_ValueError, "x and res are required");
+        } else {
+            double used;
+            int ncl, nbad;
+            int st = eval_core(P, bufs[0].b.buf, rho_end, warm, roots_exact, bufs[1].b.buf,
+                               bufs[2].held ? bufs[2].b.buf : NULL, &used, &ncl, &nbad);
+            out = Py_BuildValue("iiid", st, ncl, nbad, used);
+        }
+    }
+    release(bufs, 3);
+    release_problem(P);
+    PyMem_Free(P);
+    return out;
+}
+
+/* ------------------------------------------------------------------ dense linear algebra */
+typedef void (*dsyrk_t)(char *, char *, int *, int *, double *, double *, int *, double *,
+                        double *, int *);
+typedef void (*dgemv_t)(char *, int *, int *, double *, double *, int *, double *, int *,
+                        double *, double *, int *);
+static dsyrk_t blas_dsyrk = NULL;      /* scipy's BLAS (scipy.linalg.cython_blas), when found */
+static dgemv_t blas_dgemv = NULL;
+
+/* A = J^T J (P x P, full) and g = J^T r for J (m, P) row-major. */
+static void normal_equations(const double *J, const double *r, int m, int P, double *A, double *g) {
+    if (blas_dsyrk && blas_dgemv) {
+        /* J row-major (m, P) is J^T column-major (P, m): A = J^T (J^T)^T, g = J^T r */
+        char uplo = 'U', trans = 'N';
+        int nn = P, kk = m, lda = P, inc = 1;
+        double one = 1.0, zero = 0.0;
+        blas_dsyrk(&uplo, &trans, &nn, &kk, &one, (double *)J, &lda, &zero, A, &nn);
+        blas_dgemv(&trans, &nn, &kk, &one, (double *)J, &lda, (double *)r, &inc, &zero, g, &inc);
+        for (int i = 0; i < P; i++)          /* column-major upper -> both triangles */
+            for (int j = i + 1; j < P; j++) A[(long)i * P + j] = A[(long)j * P + i];
+        return;
+    }
+    memset(A, 0, sizeof(double) * (size_t)P * P);
+    memset(g, 0, sizeof(double) * (size_t)P);
+    for (int row = 0; row < m; row++) {
+        const double *jr = J + (long)row * P;
+        const double rr = r[row];
+        for (int p = 0; p < P; p++) {
+            const double v = jr[p];
+            if (v == 0.0) continue;
+            g[p] += v * rr;
+            double *Ap = A + (long)p * P;
+            for (int q = p; q < P; q++) Ap[q] += v * jr[q];
+        }
+    }
+    for (int p = 0; p < P; p++)
+        for (int q = p + 1; q < P; q++) A[(long)q * P + p] = A[(long)p * P + q];
+}
+
+/* In-place Cholesky M = L L^T (lower, row-major); 0 when not positive definite: a pivot
+ * <= SINGULAR_PIVOT x the largest diagonal element, or NaN (lm.py's _solve_damped). */
+#define SINGULAR_PIVOT 1e-12
+static int cholesky(double *M, int P) {
+    double dmax = 0.0;
+    for (int j = 0; j < P; j++)
+        if (M[(long)j * P + j] > dmax) dmax = M[(long)j * P + j];
+    for (int j = 0; j < P; j++) {
+        double d = M[(long)j * P + j];
+        for (int k = 0; k < j; k++) d -= M[(long)j * P + k] * M[(long)j * P + k];
+        if (!(d > SINGULAR_PIVOT * dmax)) return 0;
+        d = sqrt(d);
+        M[(long)j * P + j] = d;
+        for (int i = j + 1; i < P; i++) {
+            double v = M[(long)i * P + j];
+            for (int k = 0; k < j; k++) v -= M[(long)i * P + k] * M[(long)j * P + k];
+            M[(long)i * P + j] = v / d;
+        }
+    }
+    return 1;
+}
+
+static void forward(const double *L, int P, const double *b, double *y) {   /* L y = b */
+    for (int i = 0; i < P; i++) {
+        double v = b[i];
+        for (int k = 0; k < i; k++) v -= L[(long)i * P + k] * y[k];
+        y[i] = v / L[(long)i * P + i];
+    }
+}
+
+static void backward(const double *L, int P, const double *y, double *x) {  /* L^T x = y */
+    for (int i = P - 1; i >= 0; i--) {
+        double v = y[i];
+        for (int k = i + 1; k < P; k++) v -= L[(long)k * P + i] * x[k];
+        x[i] = v / L[(long)i * P + i];
+    }
+}
+
+static double dot(const double *a, const double *b, int n) {
+    double s = 0.0;
+    for (int i = 0; i < n; i++) s += a[i] * b[i];
+    return s;
+}
+
+/* p = -(As + lam I)^-1 gs; the factor in L. 0 when not positive definite or p not finite. */
+static int solve_damped(const double *As, const double *gs, double lam, int P, double *L,
+                        double *tmp, double *p) {
+    memcpy(L, As, sizeof(double) * (size_t)P * P);
+    if (lam != 0.0)
+        for (int i = 0; i < P; i++) L[(long)i * P + i] += lam;
+    if (!cholesky(L, P)) return 0;
+    forward(L, P, gs, tmp);
+    backward(L, P, tmp, p);
+    double sum = 0.0;
+    for (int i = 0; i < P; i++) {
+        p[i] = -p[i];
+        sum += p[i];
+    }
+    return isfinite(sum);
+}
+
+/* ------------------------------------------------------------- Levenberg-Marquardt (lm.py) */
+#define ACCEPT_RATIO 1e-4
+#define STEP_BOUND_FACTOR 100.0
+#define LAMBDA_SEARCH_STEPS 10
+
+typedef struct {
+    int P;
+    double *As, *gs, *L, *tmp, *p, *best_p, *gn;
+    int have_gn;
+} lmws_t;
+
+/* Moré's search for lam >= 0 with |p(lam)| ~ delta (lm.py's _lm_step); the step into ws->p. */
+static double lm_step(lmws_t *ws, double delta, double lam) {
+    const int P = ws->P;
+    const double gnorm = sqrt(dot(ws->gs, ws->gs, P));
+    if (ws->have_gn && sqrt(dot(ws->gn, ws->gn, P)) <= 1.1 * delta) {
+        memcpy(ws->p, ws->gn, sizeof(double) * P);
+        return 0.0;                                     /* Gauss-Newton step inside the region */
+    }
+    double lo = 0.0, hi = gnorm / delta;
+    if (lam <= 0.0) lam = 1e-3 * hi;
+    int have_best = 0;
+    double best_lam = 0.0;
+    for (int it = 0; it < LAMBDA_SEARCH_STEPS; it++) {
+        if (!(lo < lam && lam < hi)) {
+            double gm = sqrt(lo * hi);
+            lam = 1e-3 * hi > gm ? 1e-3 * hi : gm;
+        }
+        if (!solve_damped(ws->As, ws->gs, lam, P, ws->L, ws->tmp, ws->p)) {
+            lo = lam;                                   /* not positive definite: more damping */
+            continue;
+        }
+        const double pn = sqrt(dot(ws->p, ws->p, P));
+        have_best = 1;
+        best_lam = lam;
+        memcpy(ws->best_p, ws->p, sizeof(double) * P);
+        if (fabs(pn - delta) <= 0.1 * delta) break;
+        if (pn > delta) lo = lo > lam ? lo : lam;
+        else hi = hi < lam ? hi : lam;
+        forward(ws->L, P, ws->p, ws->tmp);              /* q = L^-1 p */
+        const double qn2 = dot(ws->tmp, ws->tmp, P);
+        lam = lam + (pn * pn / qn2) * (pn - delta) / delta;
+    }
+    if (!have_best) {
+        lam = hi > 0 ? hi : 1.0;
+        while (!solve_damped(ws->As, ws->gs, lam, P, ws->L, ws->tmp, ws->p)) lam *= 10.0;
+        return lam;
+    }
+    memcpy(ws->p, ws->best_p, sizeof(double) * P);
+    return best_lam;
+}
+
+/* The callback for an exact branch end: branch_end(coefficients tuple) -> float. */
+static int exact_branch_end(PyObject *fn, const problem_t *P, const double *x, double *out) {
+    const double *ip = x + P->n_ext;
+    PyObject *tup = PyTuple_New(P->npsc + 1);
+    if (!tup) return 0;
+    PyTuple_SET_ITEM(tup, 0, PyFloat_FromDouble(ip[4] * P->psc[0]));
+    PyTuple_SET_ITEM(tup, 1, PyFloat_FromDouble(0.0));
+    for (int j = 1; j < P->npsc; j++) PyTuple_SET_ITEM(tup, j + 1, PyFloat_FromDouble(ip[4 + j] * P->psc[j]));
+    PyObject *r = PyObject_CallOneArg(fn, tup);
+    Py_DECREF(tup);
+    if (!r) return 0;
+    *out = PyFloat_AsDouble(r);
+    Py_DECREF(r);
+    return !PyErr_Occurred();
+}
+
+typedef struct {
+    const problem_t *P;
+    PyObject *branch_end_fn;
+    int warm;
+    double rho_end;                /* branch end of the latest evaluation */
+    int n_clamped, n_bad;
+} evalctx_t;
+
+/* Residuals (and J) at x with the warm-start rules of _Problem._evaluate_c; -1 on a Python
+ * error (from the branch-end callback). ``same``: J right after the residual at this x. */
+static int lm_eval(evalctx_t *E, const double *x, double *res, double *J, int same) {
+    double used;
+    int st;
+    if (same) {
+        st = eval_core(E->P, x, E->rho_end, 1, 1, res, J, &used, &E->n_clamped, &E->n_bad);
+    } else {
+        st = eval_core(E->P, x, -1.0, E->warm, 0, res, J, &used, &E->n_clamped, &E->n_bad);
+        if (st != 0) {
+            double be;
+            if (!exact_branch_end(E->branch_end_fn, E->P, x, &be)) return -1;
+            st = eval_core(E->P, x, be, E->warm, 0, res, J, &used, &E->n_clamped, &E->n_bad);
+        }
+    }
+    E->warm = E->P->poly;
+    E->rho_end = used;
+    return st;
+}
+
+PyDoc_STRVAR(lm_solve_doc,
+"lm_solve(x, z1, n_targets, correct, RpbT, bounds, uv_t, pscale, rho_limit, rho, res, J,\n"
+"         branch_end, ftol, xtol, gtol, max_nfev) -> (status, cost, nfev, njev, history,\n"
+"         rho_end, j_valid, n_clamped, n_bad)\n\n"
+"host.calibration.lm.levenberg_marquardt on this kernel's residuals, all in C: ``x`` (P) is the\n"
+"start and receives the solution; ``res`` the residuals there (``rho`` its roots); ``J`` a work\n"
+"buffer (2n, P) holding J at the solution when ``j_valid``. ``branch_end(coefficients)`` gives\n"
+"the exact end of the first increasing branch when no bound can be certified. ``cost`` is the\n"
+"sum of squares; ``history`` the sum of squares at every accepted iterate; ``status`` a key of\n"
+"lm.MESSAGES.");
+
+static PyObject *lm_solve(PyObject *self, PyObject *args) {
+    PyObject *ox, *oR, *ob, *ouv, *opsc, *orho, *ores, *oJ, *fn;
+    double z1, rho_limit, ftol, xtol, gtol;
+    int K, correct, max_nfev;
+    if (!PyArg_ParseTuple(args, "OdipOOOOdOOOOdddi", &ox, &z1, &K, &correct, &oR, &ob, &ouv, &opsc,
+                          &rho_limit, &orho, &ores, &oJ, &fn, &ftol, &xtol, &gtol, &max_nfev))
+        return NULL;
+    if (!PyCallable_Check(fn)) {
+        PyErr_SetString(PyExc_TypeError, "branch_end must be callable");
+        return NULL;
+    }
+    problem_t *P = PyMem_Malloc(sizeof(problem_t));
+    if (!P) return PyErr_NoMemory();
+    buf_t bufs[3];
+    memset(bufs, 0, sizeof bufs);
+    PyObject *out = NULL, *history = NULL;
+    double *mem = NULL;
+    if (!parse_problem(P, z1, K, correct, oR, ob, ouv, opsc, rho_limit, orho) ||
+        !get_buf(ox, &bufs[0], 1, P->nx, "x") || !get_buf(ores, &bufs[1], 1, 2 * P->n, "res") ||
+        !get_buf(oJ, &bufs[2], 1, (Py_ssize_t)P->nx * 2 * P->n, "J"))
+        goto finish;
+    if (!bufs[0].held || !bufs[1].held || !bufs[2].held) {
+        PyErr_SetString(PyExc_ValueError, "x, res and J are required");
+        goto finish;
+    }
+    const int NP = P->nx, m = (int)(2 * P->n);
+    double *x = bufs[0].b.buf, *r = bufs[1].b.buf, *J = bufs[2].b.buf;
+    /* work memory: r_new (m), A, As, L (P x P), g, col, diag, x_new and the step vectors (P) */
+    mem = PyMem_Malloc(sizeof(double) * ((size_t)m + 3 * (size_t)NP * NP + 10 * (size_t)NP));
+    history = PyList_New(0);
+    if (!mem || !history) {
+        PyErr_NoMemory();
+        goto finish;
+    }
+    double *r_new = mem, *A = r_new + m, *As = A + (size_t)NP * NP, *L = As + (size_t)NP * NP;
+    double *g = L + (size_t)NP * NP, *col = g + NP, *diag = col + NP, *x_new = diag + NP;
+    lmws_t ws = {NP, As, x_new + NP, L, x_new + 2 * NP, x_new + 3 * NP, x_new + 4 * NP,
+                 x_new + 5 * NP, 0};
+    evalctx_t E = {P, fn, 0, 0.0, 0, 0};
+    const char *status = NULL;
+    int nfev = 1, njev = 0, j_valid = 0;
+    /* the accepted residuals live in ``cur`` (r or r_new), trial ones in the other buffer */
+    double *cur = r, *trial = r_new;
+    if (lm_eval(&E, x, cur, NULL, 0) < 0) goto finish;
+    double cost = dot(cur, cur, m);
+    if (!isfinite(cost)) {
+        status = "nonfinite";
+    }
+    {
+        PyObject *v = PyFloat_FromDouble(cost);
+        if (!v || PyList_Append(history, v) < 0) {
+            Py_XDECREF(v);
+            goto finish;
+        }
+        Py_DECREF(v);
+    }
+    if (status) goto done;
+    int have_diag = 0, have_delta = 0, first = 1;
+    double delta = 0.0, lam = 0.0, xnorm = 0.0;
+    for (;;) {
+        if (cost == 0.0) { status = "zero"; goto done; }
+        if (lm_eval(&E, x, cur, J, 1) < 0) goto finish;     /* J right after the residual at x */
+        njev++;
+        j_valid = 1;
+        normal_equations(J, cur, m, NP, A, g);
+        double csum = 0.0, gsum = 0.0, gmax = 0.0;
+        for (int i = 0; i < NP; i++) {
+            col[i] = sqrt(A[(long)i * NP + i]);
+            csum += col[i];
+            gsum += g[i];
+        }
+        if (!isfinite(csum + gsum)) { status = "nonfinite"; goto done; }
+        for (int i = 0; i < NP; i++) {            /* gtol: MINPACK's cosine (zero columns skip) */
+            double q = col[i] > 0.0 ? fabs(g[i]) / col[i] : 0.0;
+            if (q > gmax) gmax = q;
+        }
+        if (gmax <= gtol * sqrt(cost)) { status = "gtol"; goto done; }
+        for (int i = 0; i < NP; i++) {
+            if (!have_diag) diag[i] = col[i] > 0.0 ? col[i] : 1.0;
+            else if (col[i] > diag[i]) diag[i] = col[i];
+        }
+        have_diag = 1;
+        for (int i = 0; i < NP; i++) {
+            for (int j = 0; j < NP; j++) As[(long)i * NP + j] = A[(long)i * NP + j] / diag[i] / diag[j];
+            ws.gs[i] = g[i] / diag[i];
+        }
+        xnorm = 0.0;
+        for (int i = 0; i < NP; i++) xnorm += (diag[i] * x[i]) * (diag[i] * x[i]);
+        xnorm = sqrt(xnorm);
+        if (!have_delta) {
+            delta = xnorm > 0 ? STEP_BOUND_FACTOR * xnorm : STEP_BOUND_FACTOR;
+            have_delta = 1;
+        }
+        ws.have_gn = solve_damped(As, ws.gs, 0.0, NP, L, ws.tmp, ws.gn);
+        for (;;) {        /* trial steps at this iterate until one is accepted or a test is met */
+            lam = lm_step(&ws, delta, lam);
+            const double *p = ws.p;
+            const double pnorm = sqrt(dot(p, p, NP));
+            if (first) {
+                if (pnorm < delta) delta = pnorm;
+                first = 0;
+            }
+            for (int i = 0; i < NP; i++) x_new[i] = x[i] + p[i] / diag[i];
+            if (lm_eval(&E, x_new, trial, NULL, 0) < 0) goto finish;
+            nfev++;
+            const double cost_new = dot(trial, trial, m);
+            double jh2 = 0.0;                                   /* |J h|^2 = p As p */
+            for (int i = 0; i < NP; i++) jh2 += p[i] * dot(As + (long)i * NP, p, NP);
+            const double lp2 = lam * pnorm * pnorm;
+            const double prered = (jh2 + 2.0 * lp2) / cost;
+            const double dirder = -(jh2 + lp2) / cost;
+            const double actred = isfinite(cost_new) && cost_new < 100.0 * cost
+                                  ? 1.0 - cost_new / cost : -1.0;
+            const double ratio = prered != 0 ? actred / prered : 0.0;
+            if (ratio <= 0.25) {                                /* MINPACK's radius update */
+                double temp = actred >= 0 ? 0.5 : 0.5 * dirder / (dirder + 0.5 * actred);
+                if (cost_new >= 100.0 * cost || !isfinite(cost_new) || temp < 0.1) temp = 0.1;
+                delta = temp * (delta < pnorm / 0.1 ? delta : pnorm / 0.1);
+                lam = lam / temp;
+            } else if (lam == 0.0 || ratio >= 0.75) {
+                delta = pnorm / 0.5;
+                lam = 0.5 * lam;
+            }
+            const int accepted = ratio >= ACCEPT_RATIO;
+            if (accepted) {
+                memcpy(x, x_new, sizeof(double) * NP);
+                double *sw = cur; cur = trial; trial = sw;
+                cost = cost_new;
+                PyObject *v = PyFloat_FromDouble(cost);
+                if (!v || PyList_Append(history, v) < 0) {
+                    Py_XDECREF(v);
+                    goto finish;
+                }
+                Py_DECREF(v);
+                xnorm = 0.0;
+                for (int i = 0; i < NP; i++) xnorm += (diag[i] * x[i]) * (diag[i] * x[i]);
+                xnorm = sqrt(xnorm);
+                j_valid = 0;
+            }
+            const int f_conv = fabs(actred) <= ftol && prered <= ftol && 0.5 * ratio <= 1.0;
+            const int x_conv = delta <= xtol * xnorm;
+            if (f_conv || x_conv || nfev >= max_nfev || delta <= 1e-300) {
+                if (!accepted) {      /* leave the roots (warm start) and residuals at x */
+                    if (lm_eval(&E, x, cur, NULL, 0) < 0) goto finish;
+                    j_valid = 0;
+                }
+                if (f_conv || x_conv)
+                    status = f_conv && x_conv ? "ftol+xtol" : (f_conv ? "ftol" : "xtol");
+                else if (nfev >= max_nfev) status = "max_nfev";
+                else status = "stalled";
+                goto done;
+            }
+            if (accepted) break;
+        }
+    }
+done:
+    if (cur != r) memcpy(r, cur, sizeof(double) * m);
+    out = Py_BuildValue("sdiiOdiii", status, cost, nfev, njev, history, E.rho_end, j_valid,
+                        E.n_clamped, E.n_bad);
+finish:
+    Py_XDECREF(history);
+    PyMem_Free(mem);
+    release(bufs, 3);
+    release_problem(P);
+    PyMem_Free(P);
+    return out;
+}
+
+PyDoc_STRVAR(normal_doc, "normal(J, r, A, g): A = J^T J and g = J^T r for J (m, P) row-major (the\n"
+"normal equations of lm_solve, exposed for tests).");
+
+static PyObject *normal(PyObject *self, PyObject *args) {
+    PyObject *oJ, *or_, *oA, *og;
+    if (!PyArg_ParseTuple(args, "OOOO", &oJ, &or_, &oA, &og)) return NULL;
+    buf_t b[4];
+    memset(b, 0, sizeof b);
+    Py_buffer rb;
+    if (PyObject_GetBuffer(or_, &rb, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return NULL;
+    Py_ssize_t m = rb.len / 8;
+    PyBuffer_Release(&rb);
+    Py_buffer gb;
+    if (PyObject_GetBuffer(og, &gb, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0) return NULL;
+    Py_ssize_t P = gb.len / 8;
+    PyBuffer_Release(&gb);
+    PyObject *out = NULL;
+    if (get_buf(oJ, &b[0], 0, m * P, "J") && get_buf(or_, &b[1], 0, m, "r") &&
+        get_buf(oA, &b[2], 1, P * P, "A") && get_buf(og, &b[3], 1, P, "g") && b[0].held &&
+        b[1].held && b[2].held && b[3].held) {
+        normal_equations(b[0].b.buf, b[1].b.buf, (int)m, (int)P, b[2].b.buf, b[3].b.buf);
+        out = Py_None;
+        Py_INCREF(out);
+    } else if (!PyErr_Occurred()) {
+        PyErr_SetString(PyExc_ValueError, "J, r, A and g are required");
+    }
+    release(b, 4);
+    return out;
 }
 
 static PyMethodDef methods[] = {
+    {"normal", normal, METH_VARARGS, normal_doc},
     {"evaluate", evaluate, METH_VARARGS, evaluate_doc},
+    {"lm_solve", lm_solve, METH_VARARGS, lm_solve_doc},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "_kernel",
-    "Compiled residual and Jacobian of the calibration estimator (see _kernel.c).", -1, methods,
+    "Compiled residual, Jacobian and Levenberg-Marquardt of the calibration estimator (see\n"
+    "_kernel.c).", -1, methods, NULL, NULL, NULL, NULL,
 };
 
-PyMODINIT_FUNC PyInit__kernel(void) { return PyModule_Create(&module); }
+/* scipy's BLAS through its Cython capsules (no link-time dependency); loops when absent */
+static void *capsule_fn(PyObject *capi, const char *name) {
+    PyObject *cap = PyDict_GetItemString(capi, name);
+    if (!cap || !PyCapsule_CheckExact(cap)) return NULL;
+    void *fnp = PyCapsule_GetPointer(cap, PyCapsule_GetName(cap));
+    if (!fnp) PyErr_Clear();
+    return fnp;
+}
+
+PyMODINIT_FUNC PyInit__kernel(void) {
+    PyObject *m = PyModule_Create(&module);
+    if (!m) return NULL;
+    /* IRHS_KERNEL_NO_BLAS=1: the plain loops (tests run both) */
+    const char *no_blas = getenv("IRHS_KERNEL_NO_BLAS");
+    PyObject *blas = (no_blas && no_blas[0] == '1') ? NULL
+                     : PyImport_ImportModule("scipy.linalg.cython_blas");
+    if (blas) {
+        PyObject *capi = PyObject_GetAttrString(blas, "__pyx_capi__");
+        if (capi && PyDict_Check(capi)) {
+            blas_dsyrk = (dsyrk_t)capsule_fn(capi, "dsyrk");
+            blas_dgemv = (dgemv_t)capsule_fn(capi, "dgemv");
+        }
+        Py_XDECREF(capi);
+        Py_DECREF(blas);
+    }
+    PyErr_Clear();
+    PyModule_AddIntConstant(m, "scipy_blas", blas_dsyrk != NULL && blas_dgemv != NULL);
+    return m;
+}

@@ -25,7 +25,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from host.calibration.geometry import AXIS_ORDERS, OFFSET_FORMS, R_C_P, R_P_B
-from host.calibration.lm import levenberg_marquardt
+from host.calibration.lm import LMResult, levenberg_marquardt
 from host.calibration.models import EquidistantModel, ScaramuzzaModel, branch_end
 from host.calibration.simulation import CalibrationGuess, Extrinsics, Observations
 from host.errors import InputError
@@ -424,18 +424,44 @@ class _Problem:
         pscale = None if self.kind == "ideal" else self._pscale_t
         geo = self.geo
         J = self._Jc if jac else None
-        args = [x, self.z1, self.K, self.form == "correct", geo.RpbT, geo.bounds_f, geo.uv_t,
-                pscale, self._rho_max, rho_end, self._rho_c, self._c_warm or same, same,
-                self._res, J]
+        args = [x, *self._kernel_problem(), rho_end, self._c_warm or same, same, self._res, J]
         status, n_clamped, n_bad, rho_end = _kernel.evaluate(*args)
         if status != 0:                      # cold, or the certified bound does not suffice
             a = (x[self.n_ext + 4:] * self._pscale).tolist()
-            args[9] = branch_end(np.array([a[0], 0.0] + a[1:]), self._rho_max)
+            args[10] = self._branch_end([a[0], 0.0] + a[1:])
             status, n_clamped, n_bad, rho_end = _kernel.evaluate(*args)
         self._c_warm = pscale is not None
         self.all_imaged = n_clamped == 0 and n_bad == 0
         self._cstate = (key, jac, rho_end)
         self._state = None                        # the buffers now hold the kernel's results
+
+    def _kernel_problem(self):
+        """The kernel's problem arguments (z1 .. rho)."""
+        geo = self.geo
+        return (self.z1, self.K, self.form == "correct", geo.RpbT, geo.bounds_f, geo.uv_t,
+                None if self.kind == "ideal" else self._pscale_t, self._rho_max, self._rho_c)
+
+    def _branch_end(self, coef) -> float:
+        return branch_end(np.asarray(coef, float), self._rho_max)
+
+    def solve_lm(self, x0, ftol, xtol, gtol, max_nfev):
+        """:func:`host.calibration.lm.levenberg_marquardt` from ``x0``: with the compiled
+        kernel the whole solve runs in C (``_kernel.lm_solve``, the same algorithm and
+        tests), else in Python on this problem's residual and Jacobian. Returns an LMResult."""
+        self.reset_warm_start()
+        if self.kernel != "c":
+            return levenberg_marquardt(self.residual, self.jacobian_t, x0, ftol=ftol, xtol=xtol,
+                                       gtol=gtol, max_nfev=max_nfev)
+        x = np.array(x0, float)
+        status, cost, nfev, njev, history, rho_end, j_valid, n_clamped, n_bad = _kernel.lm_solve(
+            x, *self._kernel_problem(), self._res, self._Jc, self._branch_end, float(ftol),
+            float(xtol), float(gtol), int(max_nfev))
+        self._c_warm = self.kind != "ideal"
+        self.all_imaged = n_clamped == 0 and n_bad == 0
+        self._cstate = (x.tobytes(), bool(j_valid), rho_end)   # the buffers hold x's results
+        self._state = None
+        return LMResult(x, 0.5 * cost, status, status not in ("max_nfev", "nonfinite"), nfev,
+                        njev, history)
 
     def _residual_numpy(self, x):
         """The numpy reference of :meth:`residual` (keeps the state for the Jacobian)."""
@@ -670,8 +696,7 @@ def _solve(prob: _Problem, x0, opt: CalibrationOptions, loss=None, f_scale=1.0):
     prob.reset_warm_start()
     analytic = opt.jacobian == "analytic"
     if loss is None and analytic and opt.method == "dense":
-        res = levenberg_marquardt(prob.residual, prob.jacobian_t, x0, ftol=opt.ftol,
-                                  xtol=opt.xtol, gtol=opt.gtol, max_nfev=opt.max_nfev)
+        res = prob.solve_lm(x0, opt.ftol, opt.xtol, opt.gtol, opt.max_nfev)
         return res, list(res.cost_history)
     jac = prob.jac if analytic else "2-point"
     fun = prob.fun if analytic else (prob.residual_model_api if opt.jacobian == "2-point-model"

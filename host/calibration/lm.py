@@ -12,6 +12,11 @@ theory"), on the normal equations instead of a QR of J:
     trust region |D h| <= delta; the step h(lam) = -(J^T J + lam D^2)^-1 J^T r with lam found by
     Moré's safeguarded Newton iteration on |D h(lam)| = delta (within 10%; lam = 0, the
     Gauss-Newton step, when that lies inside);
+    a (damped) normal matrix whose Cholesky pivot falls below 1e-12 of its largest diagonal
+    element counts as singular (our rule; MINPACK's QR only skips exact zeros): at a symmetric
+    start (Table 2's targets on the Z axis leave one direction unobserved) the Gauss-Newton step
+    would be rounding noise, so the damped search takes over, the same in the C and Python
+    implementations;
     gain ratio q = actual / predicted reduction; q <= 1/4: shrink delta, q >= 3/4 (or a
     Gauss-Newton step): delta = 2 |D h| (MINPACK's update); accept when q >= 1e-4.
 Stopping criteria with MINPACK's semantics (so the estimator's tolerances mean the same thing
@@ -30,6 +35,7 @@ import numpy as np
 from scipy.linalg.lapack import dposv, dtrtrs
 
 ACCEPT_RATIO = 1e-4
+SINGULAR_PIVOT = 1e-12         # Cholesky pivot^2 / largest diagonal below which J^T J is singular
 STEP_BOUND_FACTOR = 100.0      # MINPACK's ``factor``: initial delta = factor |D x0|
 LAMBDA_SEARCH_STEPS = 10
 
@@ -63,12 +69,18 @@ class LMResult:
 
 
 def _solve_damped(As, gs, lam):
-    """p = -(As + lam I)^-1 gs by Cholesky; returns (p, lower factor) or (None, None)."""
+    """p = -(As + lam I)^-1 gs by Cholesky; returns (p, lower factor) or (None, None) when the
+    matrix is not positive definite or numerically singular (a pivot <= SINGULAR_PIVOT x its
+    largest diagonal element)."""
     M = As.copy()
     if lam != 0.0:
         M.flat[:: len(M) + 1] += lam
+    dmax = float(M.diagonal().max())
     c, p, info = dposv(M, gs, lower=1, overwrite_a=1)
     if info != 0 or not math.isfinite(p.sum()):
+        return None, None
+    piv = c.diagonal()
+    if float(np.min(piv)) ** 2 <= SINGULAR_PIVOT * dmax:
         return None, None
     p *= -1.0
     return p, c

@@ -110,11 +110,12 @@ def test_bad_buffers_are_refused():
 
     _pn, pc, x0 = _pair("ideal", "printed", "printed")
     geo = pc.geo
-    args = [x0, 10.0, 3, False, geo.RpbT, geo.bounds_f, geo.uv_t, None, 1920.0, -1.0, pc._rho_c,
+    args = [x0, 10.0, 3, False, geo.RpbT, geo.bounds_f, geo.uv_t, None, 1920.0, pc._rho_c, -1.0,
             False, False, pc._res, None]
     assert _kernel.evaluate(*args)[0] == 0
     for i, bad in [(0, x0[:-1]), (4, geo.RpbT[:, :, :-1].copy()), (13, np.empty(5)),
-                   (0, x0.astype(np.float32)), (14, np.empty((3, 3)))]:
+                   (0, x0.astype(np.float32)), (14, np.empty((3, 3))), (9, np.empty(3)),
+                   (5, np.array([0.0, 5.0, 2.0, float(len(pc._rho_c))]))]:
         b = list(args)
         b[i] = bad
         with pytest.raises(ValueError):
@@ -128,3 +129,74 @@ def test_kernel_option_is_checked():
     if not kernel_available():
         with pytest.raises(InputError, match="not built"):
             calibrate(obs, options=CalibrationOptions(kernel="c"))
+
+
+@needs_kernel
+@pytest.mark.parametrize("kind", ["ideal", "poly"])
+@pytest.mark.parametrize("sigma,seed", [(0.0, 0), (1.0, 21), (2.0, 22)])
+def test_compiled_lm_follows_the_python_lm(kind, sigma, seed):
+    """_kernel.lm_solve is host.calibration.lm.levenberg_marquardt in C: from the same start on
+    the same (compiled) residuals it takes the same accepted steps to the same solution (up to
+    rounding: the Cholesky factorisations differ), with the same stopping test."""
+    from host.calibration.lm import levenberg_marquardt
+
+    noisy, clean = simulate(sigma, seed)
+    obs = clean if sigma == 0.0 else noisy
+    ref = calibrate(obs, options=CalibrationOptions(kernel="numpy"))
+    pc = _Problem(obs, 3, "printed", 10.0, kind, 4, 384, 288, kernel="c")
+    if kind == "ideal":   # from Table 2's guess (rank-deficient: targets on the axis)
+        from host.calibration.models import EquidistantModel
+        from host.calibration.simulation import CalibrationGuess
+        g = CalibrationGuess()
+        ex = replace(TABLE2_TRUE_EXTRINSICS, targets=np.asarray(g.targets, float).copy(),
+                     camera_xyz=np.asarray(g.camera_xyz, float), alpha_deg=g.alpha_deg,
+                     beta_deg=g.beta_deg, phi_deg=g.phi_deg)
+        ex.targets[0, 2] = 10.0
+        x0 = pc.pack(ex, EquidistantModel(g.u0, g.v0, g.f_px, 384, 288))
+    else:                 # from a perturbed solution
+        x0 = pc.pack(ref.extrinsics, ref.intrinsics) * (1.0 + 1e-3)
+    pc.reset_warm_start()
+    py = levenberg_marquardt(pc.residual, pc.jacobian_t, x0, ftol=1e-12, xtol=1e-12, gtol=3e-4)
+    c = pc.solve_lm(x0, 1e-12, 1e-12, 3e-4, 5000)
+    assert c.success and py.success and c.status == py.status
+    assert abs(len(c.cost_history) - len(py.cost_history)) <= 1
+    assert c.cost == pytest.approx(py.cost, rel=1e-6, abs=1e-12)
+    # the problem's buffers hold the solution's residuals afterwards
+    assert np.array_equal(pc.residual(c.x), pc._res.reshape(-1))
+    pn = _Problem(obs, 3, "printed", 10.0, kind, 4, 384, 288, kernel="numpy")
+    assert np.allclose(pc.residual(c.x), pn.residual(c.x), atol=1e-9)
+
+
+@needs_kernel
+def test_compiled_normal_equations():
+    from host.calibration import _kernel
+
+    rng = np.random.default_rng(0)
+    J, r = rng.normal(size=(1330, 22)), rng.normal(size=1330)
+    A, g = np.empty((22, 22)), np.empty(22)
+    _kernel.normal(J, r, A, g)
+    assert np.allclose(A, J.T @ J, rtol=0, atol=1e-10) and np.allclose(g, J.T @ r, atol=1e-10)
+    with pytest.raises(ValueError):
+        _kernel.normal(J, r, np.empty((21, 22)), g)
+
+
+@needs_kernel
+def test_plain_loops_without_scipy_blas():
+    """IRHS_KERNEL_NO_BLAS=1 makes the kernel use its own loops for J^T J (the path taken when
+    scipy's BLAS capsules are absent): same calibration."""
+    import subprocess
+    import sys
+
+    code = ("import json; from host.calibration import _kernel; "
+            "from host.calibration.estimator import calibrate; "
+            "from host.calibration.simulation import simulate; "
+            "r = calibrate(simulate(1.0, 31)[0]); "
+            "print(json.dumps([_kernel.scipy_blas, r.mre_px, r.converged]))")
+    env = dict(os.environ, IRHS_KERNEL_NO_BLAS="1")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True, timeout=120)
+    import json
+    blas, mre, converged = json.loads(out.stdout)
+    ref = calibrate(simulate(1.0, 31)[0])
+    assert blas == 0 and converged
+    assert mre == pytest.approx(ref.mre_px, rel=1e-6)
