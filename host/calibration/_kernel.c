@@ -228,6 +228,63 @@ static int increasing_up_to(const double *c, int nc, double rho_hi) {
     return c[0] > 0.0 && low > 0.0;
 }
 
+static double polyval_c(const double *q, int d, double x) {
+    double p = q[d];
+    for (int i = d - 1; i >= 0; i--) p = p * x + q[i];
+    return p;
+}
+
+/* The real roots of q (ascending coefficients, degree d) in [lo, hi], ascending, into out;
+ * returns how many. The roots of q' split [lo, hi] into monotone pieces; a sign change on a
+ * piece is bisected to the last bit, and an extremum where |q| is within 1e-12 of the size of
+ * its terms counts as a (double) root, so that a narrow dip down to zero is not missed (the
+ * numpy reference takes the roots of the companion matrix: models.branch_end). */
+static int real_roots(const double *q, int d, double lo, double hi, double *out) {
+    while (d > 0 && q[d] == 0.0) d--;
+    if (d == 0) return 0;
+    double dq[MAX_COEF], crit[MAX_COEF], pts[MAX_COEF + 2];
+    for (int i = 1; i <= d; i++) dq[i - 1] = i * q[i];
+    int ncr = real_roots(dq, d - 1, lo, hi, crit);
+    int np_ = 0, cnt = 0;
+    pts[np_++] = lo;
+    for (int j = 0; j < ncr; j++) if (crit[j] > lo && crit[j] < hi) pts[np_++] = crit[j];
+    pts[np_++] = hi;
+    for (int j = 0; j + 1 < np_; j++) {
+        double l = pts[j], h = pts[j + 1], fl = polyval_c(q, d, l), fh = polyval_c(q, d, h);
+        if (j > 0) {                  /* l is an extremum: a touching (double) root? */
+            double scale = 0.0, pw = 1.0;
+            for (int i = 0; i <= d; i++, pw *= fabs(l)) scale += fabs(q[i]) * pw;
+            if (fabs(fl) <= 1e-12 * scale) {
+                if (cnt == 0 || out[cnt - 1] < l) out[cnt++] = l;
+                continue;
+            }
+        } else if (fl == 0.0) {
+            out[cnt++] = l;
+            continue;
+        }
+        if ((fl < 0.0) == (fh < 0.0) || fh == 0.0) continue;
+        for (int it = 0; it < 200; it++) {             /* bisection of the sign change */
+            double mid = 0.5 * (l + h);
+            if (mid <= l || mid >= h) break;
+            double fm = polyval_c(q, d, mid);
+            if ((fm < 0.0) == (fl < 0.0)) { l = mid; fl = fm; } else h = mid;
+        }
+        out[cnt++] = h;
+    }
+    if (polyval_c(q, d, hi) == 0.0 && (cnt == 0 || out[cnt - 1] < hi)) out[cnt++] = hi;
+    return cnt;
+}
+
+/* End of the first increasing branch of theta(rho) = atan2(rho, P(rho)): the smallest positive
+ * root of P(rho) - rho P'(rho) = sum (1 - i) c_i rho^i, at most rho_limit (models.branch_end). */
+static double branch_end_c(const double *c, int nc, double rho_limit) {
+    double q[MAX_COEF], roots[MAX_COEF];
+    for (int i = 0; i < nc; i++) q[i] = (1 - i) * c[i];
+    int nr = real_roots(q, nc - 1, 0.0, rho_limit, roots);
+    for (int j = 0; j < nr; j++) if (roots[j] > 0.0) return roots[j];
+    return rho_limit;
+}
+
 /* Residuals (and J when ``JT`` is not NULL) at ``x``. ``rho_end`` > 0: the branch end; <= 0:
  * certify one from the previous roots (see evaluate's doc). Returns the status (0 done; 1 a ray
  * past the certified bound; 2 no bound certified); the branch end used in *rho_end_out. */
@@ -271,18 +328,24 @@ static int eval_core(const problem_t *P, const double *x, double rho_end, int wa
             double rmax = 0.0;
             for (Py_ssize_t i = 0; i < n; i++) if (rho_buf[i] > rmax) rmax = rho_buf[i];
             double rho_hi = 1.25 * rmax + 1.0;
-            if (!warm || !(rho_hi < P->rho_limit) || !increasing_up_to(c, nc, rho_hi)) return 2;
-            rho_end = rho_hi;
-            exact = 0;
+            if (warm && rho_hi < P->rho_limit && increasing_up_to(c, nc, rho_hi)) {
+                rho_end = rho_hi;
+                exact = 0;
+            } else {
+                rho_end = branch_end_c(c, nc, P->rho_limit);
+            }
         }
-        double P_end, dP_end;
+    }
+    double P_end = 0.0, dP_end = 0.0;
+    if (poly) {
         horner2(c, nc, rho_end, &P_end, &dP_end);
         th_end = atan2(rho_end, P_end);
     }
     *rho_end_out = rho_end;
-    const double tol = 1e-13 * (1.0 + rho_end);
-    const double sin_end = poly ? sin(th_end) : 1.0, cos_end = poly ? cos(th_end) : -1.0;
+    double tol = 1e-13 * (1.0 + rho_end);
+    double sin_end = poly ? sin(th_end) : 1.0, cos_end = poly ? cos(th_end) : -1.0;
     int status = 0, n_clamped = 0, n_bad = 0;
+restart:
     for (int pass = (poly && !exact) ? 0 : 1; pass < 2; pass++) {
         for (int kk = 0; kk < K; kk++) {
             const double *tk = tg + 3 * kk;
@@ -301,7 +364,17 @@ static int eval_core(const problem_t *P, const double *x, double rho_end, int wa
                 /* theta <= th_end  <=>  sin(th_end - theta) >= 0 (both in [0, pi]) */
                 const int inside = zz * sin_end - r * cos_end >= 0.0;
                 if (pass == 0) {
-                    if (!inside) { status = 1; goto done; }
+                    if (!inside) {       /* past the certified bound: the exact branch end */
+                        rho_end = branch_end_c(c, nc, P->rho_limit);
+                        horner2(c, nc, rho_end, &P_end, &dP_end);
+                        th_end = atan2(rho_end, P_end);
+                        tol = 1e-13 * (1.0 + rho_end);
+                        sin_end = sin(th_end);
+                        cos_end = cos(th_end);
+                        exact = 1;
+                        *rho_end_out = rho_end;
+                        goto restart;
+                    }
                     continue;
                 }
                 /* theta: the ideal model (kept in rho for the Jacobian at the same x), cold start */
@@ -401,7 +474,6 @@ static int eval_core(const problem_t *P, const double *x, double rho_end, int wa
             }
         }
     }
-done:
     *n_clamped_out = n_clamped;
     *n_bad_out = n_bad;
     return status;
@@ -416,9 +488,10 @@ PyDoc_STRVAR(evaluate_doc,
 "(``roots_exact``: they are the roots at this ``x`` from the previous call, used as they are).\n"
 "``rho_end`` > 0: the end of the first increasing branch of theta(rho) (rays past it are clamped\n"
 "to it); <= 0: a warm call certifies theta(rho) increasing up to 1.25 x the previous roots'\n"
-"maximum + 1 px (below ``rho_limit``) and uses that; status 2 when it cannot (or the call is\n"
-"cold), status 1 when a ray lies past it: nothing is written then, call again with the exact\n"
-"branch end. ``bounds`` (K + 1 floats): row ranges of the targets. Status 0: done.");
+"maximum + 1 px (below ``rho_limit``) and uses that while every ray lies below it; otherwise\n"
+"the exact branch end is computed (the smallest positive root of P - rho P', at most\n"
+"``rho_limit``). ``bounds`` (K + 1 floats): row ranges of the targets. Status: 0.\n\n"
+"branch_end(coefficients, rho_limit) -> that exact branch end (for tests).");
 
 static PyObject *evaluate(PyObject *self, PyObject *args) {
     PyObject *ox, *oR, *ob, *ouv, *opsc, *orho, *ores, *oJT;
@@ -602,72 +675,40 @@ static double lm_step(lmws_t *ws, double delta, double lam) {
     return best_lam;
 }
 
-/* The callback for an exact branch end: branch_end(coefficients tuple) -> float. */
-static int exact_branch_end(PyObject *fn, const problem_t *P, const double *x, double *out) {
-    const double *ip = x + P->n_ext;
-    PyObject *tup = PyTuple_New(P->npsc + 1);
-    if (!tup) return 0;
-    PyTuple_SET_ITEM(tup, 0, PyFloat_FromDouble(ip[4] * P->psc[0]));
-    PyTuple_SET_ITEM(tup, 1, PyFloat_FromDouble(0.0));
-    for (int j = 1; j < P->npsc; j++) PyTuple_SET_ITEM(tup, j + 1, PyFloat_FromDouble(ip[4 + j] * P->psc[j]));
-    PyObject *r = PyObject_CallOneArg(fn, tup);
-    Py_DECREF(tup);
-    if (!r) return 0;
-    *out = PyFloat_AsDouble(r);
-    Py_DECREF(r);
-    return !PyErr_Occurred();
-}
-
 typedef struct {
     const problem_t *P;
-    PyObject *branch_end_fn;
     int warm;
     double rho_end;                /* branch end of the latest evaluation */
     int n_clamped, n_bad;
 } evalctx_t;
 
-/* Residuals (and J) at x with the warm-start rules of _Problem._evaluate_c; -1 on a Python
- * error (from the branch-end callback). ``same``: J right after the residual at this x. */
-static int lm_eval(evalctx_t *E, const double *x, double *res, double *J, int same) {
+/* Residuals (and J) at x with the warm-start rules of _Problem._evaluate_c. ``same``: J right
+ * after the residual at this x (its roots and branch end are reused). */
+static void lm_eval(evalctx_t *E, const double *x, double *res, double *J, int same) {
     double used;
-    int st;
-    if (same) {
-        st = eval_core(E->P, x, E->rho_end, 1, 1, res, J, &used, &E->n_clamped, &E->n_bad);
-    } else {
-        st = eval_core(E->P, x, -1.0, E->warm, 0, res, J, &used, &E->n_clamped, &E->n_bad);
-        if (st != 0) {
-            double be;
-            if (!exact_branch_end(E->branch_end_fn, E->P, x, &be)) return -1;
-            st = eval_core(E->P, x, be, E->warm, 0, res, J, &used, &E->n_clamped, &E->n_bad);
-        }
-    }
+    eval_core(E->P, x, same ? E->rho_end : -1.0, same ? 1 : E->warm, same, res, J, &used,
+              &E->n_clamped, &E->n_bad);
     E->warm = E->P->poly;
     E->rho_end = used;
-    return st;
 }
 
 PyDoc_STRVAR(lm_solve_doc,
 "lm_solve(x, z1, n_targets, correct, RpbT, bounds, uv_t, pscale, rho_limit, rho, res, J,\n"
-"         branch_end, ftol, xtol, gtol, max_nfev) -> (status, cost, nfev, njev, history,\n"
-"         rho_end, j_valid, n_clamped, n_bad)\n\n"
+"         ftol, xtol, gtol, max_nfev) -> (status, cost, nfev, njev, history, rho_end, j_valid,\n"
+"         n_clamped, n_bad)\n\n"
 "host.calibration.lm.levenberg_marquardt on this kernel's residuals, all in C: ``x`` (P) is the\n"
 "start and receives the solution; ``res`` the residuals there (``rho`` its roots); ``J`` a work\n"
-"buffer (2n, P) holding J at the solution when ``j_valid``. ``branch_end(coefficients)`` gives\n"
-"the exact end of the first increasing branch when no bound can be certified. ``cost`` is the\n"
+"buffer (2n, P) holding J at the solution when ``j_valid``. ``cost`` is the\n"
 "sum of squares; ``history`` the sum of squares at every accepted iterate; ``status`` a key of\n"
 "lm.MESSAGES.");
 
 static PyObject *lm_solve(PyObject *self, PyObject *args) {
-    PyObject *ox, *oR, *ob, *ouv, *opsc, *orho, *ores, *oJ, *fn;
+    PyObject *ox, *oR, *ob, *ouv, *opsc, *orho, *ores, *oJ;
     double z1, rho_limit, ftol, xtol, gtol;
     int K, correct, max_nfev;
-    if (!PyArg_ParseTuple(args, "OdipOOOOdOOOOdddi", &ox, &z1, &K, &correct, &oR, &ob, &ouv, &opsc,
-                          &rho_limit, &orho, &ores, &oJ, &fn, &ftol, &xtol, &gtol, &max_nfev))
+    if (!PyArg_ParseTuple(args, "OdipOOOOdOOOdddi", &ox, &z1, &K, &correct, &oR, &ob, &ouv, &opsc,
+                          &rho_limit, &orho, &ores, &oJ, &ftol, &xtol, &gtol, &max_nfev))
         return NULL;
-    if (!PyCallable_Check(fn)) {
-        PyErr_SetString(PyExc_TypeError, "branch_end must be callable");
-        return NULL;
-    }
     problem_t *P = PyMem_Malloc(sizeof(problem_t));
     if (!P) return PyErr_NoMemory();
     buf_t bufs[3];
@@ -695,12 +736,12 @@ static PyObject *lm_solve(PyObject *self, PyObject *args) {
     double *g = L + (size_t)NP * NP, *col = g + NP, *diag = col + NP, *x_new = diag + NP;
     lmws_t ws = {NP, As, x_new + NP, L, x_new + 2 * NP, x_new + 3 * NP, x_new + 4 * NP,
                  x_new + 5 * NP, 0};
-    evalctx_t E = {P, fn, 0, 0.0, 0, 0};
+    evalctx_t E = {P, 0, 0.0, 0, 0};
     const char *status = NULL;
     int nfev = 1, njev = 0, j_valid = 0;
     /* the accepted residuals live in ``cur`` (r or r_new), trial ones in the other buffer */
     double *cur = r, *trial = r_new;
-    if (lm_eval(&E, x, cur, NULL, 0) < 0) goto finish;
+    lm_eval(&E, x, cur, NULL, 0);
     double cost = dot(cur, cur, m);
     if (!isfinite(cost)) {
         status = "nonfinite";
@@ -718,7 +759,7 @@ static PyObject *lm_solve(PyObject *self, PyObject *args) {
     double delta = 0.0, lam = 0.0, xnorm = 0.0;
     for (;;) {
         if (cost == 0.0) { status = "zero"; goto done; }
-        if (lm_eval(&E, x, cur, J, 1) < 0) goto finish;     /* J right after the residual at x */
+        lm_eval(&E, x, cur, J, 1);     /* J right after the residual at x */
         njev++;
         j_valid = 1;
         normal_equations(J, cur, m, NP, A, g);
@@ -760,7 +801,7 @@ static PyObject *lm_solve(PyObject *self, PyObject *args) {
                 first = 0;
             }
             for (int i = 0; i < NP; i++) x_new[i] = x[i] + p[i] / diag[i];
-            if (lm_eval(&E, x_new, trial, NULL, 0) < 0) goto finish;
+            lm_eval(&E, x_new, trial, NULL, 0);
             nfev++;
             const double cost_new = dot(trial, trial, m);
             double jh2 = 0.0;                                   /* |J h|^2 = p As p */
@@ -800,7 +841,7 @@ static PyObject *lm_solve(PyObject *self, PyObject *args) {
             const int x_conv = delta <= xtol * xnorm;
             if (f_conv || x_conv || nfev >= max_nfev || delta <= 1e-300) {
                 if (!accepted) {      /* leave the roots (warm start) and residuals at x */
-                    if (lm_eval(&E, x, cur, NULL, 0) < 0) goto finish;
+                    lm_eval(&E, x, cur, NULL, 0);
                     j_valid = 0;
                 }
                 if (f_conv || x_conv)
@@ -855,7 +896,27 @@ static PyObject *normal(PyObject *self, PyObject *args) {
     return out;
 }
 
+static PyObject *branch_end_py(PyObject *self, PyObject *args) {
+    PyObject *oc;
+    double rho_limit;
+    if (!PyArg_ParseTuple(args, "Od", &oc, &rho_limit)) return NULL;
+    PyObject *seq = PySequence_Fast(oc, "coefficients must be a sequence");
+    if (!seq) return NULL;
+    int nc = (int)PySequence_Fast_GET_SIZE(seq);
+    if (nc < 1 || nc > MAX_COEF) {
+        Py_DECREF(seq);
+        PyErr_SetString(PyExc_ValueError, "1 to 32 coefficients");
+        return NULL;
+    }
+    double c[MAX_COEF];
+    for (int i = 0; i < nc; i++) c[i] = PyFloat_AsDouble(PySequence_Fast_GET_ITEM(seq, i));
+    Py_DECREF(seq);
+    if (PyErr_Occurred()) return NULL;
+    return PyFloat_FromDouble(branch_end_c(c, nc, rho_limit));
+}
+
 static PyMethodDef methods[] = {
+    {"branch_end", branch_end_py, METH_VARARGS, "branch_end(coefficients, rho_limit) -> float"},
     {"normal", normal, METH_VARARGS, normal_doc},
     {"evaluate", evaluate, METH_VARARGS, evaluate_doc},
     {"lm_solve", lm_solve, METH_VARARGS, lm_solve_doc},

@@ -413,24 +413,19 @@ class _Problem:
     def _evaluate_c(self, x, jac: bool):
         """Residuals (and J) at ``x`` by the compiled kernel, into the residual buffer of the
         numpy reference and J (2n, P). The polynomial root starts from the previous evaluation's
-        roots when the kernel can certify theta(rho) increasing up to 1.25 x their maximum
-        (+ 1 px) and every ray lies below that point's field angle; otherwise from the exact
-        branch end (as the numpy reference). A Jacobian right after the residual at the same
-        ``x`` reuses its roots and branch end."""
+        roots; the first increasing branch of theta(rho) is bounded by 1.25 x their maximum
+        (+ 1 px) when the kernel can certify theta increasing up to there and every ray lies
+        below that point's field angle, otherwise by the exact branch end (computed in C, as
+        models.branch_end). A Jacobian right after the residual at the same ``x`` reuses its
+        roots and branch end."""
         x = np.ascontiguousarray(x, float)
         key = x.tobytes()
         same = self._cstate is not None and self._cstate[0] == key
         rho_end = self._cstate[2] if same else -1.0
-        pscale = None if self.kind == "ideal" else self._pscale_t
-        geo = self.geo
-        J = self._Jc if jac else None
-        args = [x, *self._kernel_problem(), rho_end, self._c_warm or same, same, self._res, J]
-        status, n_clamped, n_bad, rho_end = _kernel.evaluate(*args)
-        if status != 0:                      # cold, or the certified bound does not suffice
-            a = (x[self.n_ext + 4:] * self._pscale).tolist()
-            args[10] = self._branch_end([a[0], 0.0] + a[1:])
-            status, n_clamped, n_bad, rho_end = _kernel.evaluate(*args)
-        self._c_warm = pscale is not None
+        _status, n_clamped, n_bad, rho_end = _kernel.evaluate(
+            x, *self._kernel_problem(), rho_end, self._c_warm or same, same, self._res,
+            self._Jc if jac else None)
+        self._c_warm = self.kind != "ideal"
         self.all_imaged = n_clamped == 0 and n_bad == 0
         self._cstate = (key, jac, rho_end)
         self._state = None                        # the buffers now hold the kernel's results
@@ -440,9 +435,6 @@ class _Problem:
         geo = self.geo
         return (self.z1, self.K, self.form == "correct", geo.RpbT, geo.bounds_f, geo.uv_t,
                 None if self.kind == "ideal" else self._pscale_t, self._rho_max, self._rho_c)
-
-    def _branch_end(self, coef) -> float:
-        return branch_end(np.asarray(coef, float), self._rho_max)
 
     def solve_lm(self, x0, ftol, xtol, gtol, max_nfev):
         """:func:`host.calibration.lm.levenberg_marquardt` from ``x0``: with the compiled
@@ -454,8 +446,8 @@ class _Problem:
                                        gtol=gtol, max_nfev=max_nfev)
         x = np.array(x0, float)
         status, cost, nfev, njev, history, rho_end, j_valid, n_clamped, n_bad = _kernel.lm_solve(
-            x, *self._kernel_problem(), self._res, self._Jc, self._branch_end, float(ftol),
-            float(xtol), float(gtol), int(max_nfev))
+            x, *self._kernel_problem(), self._res, self._Jc, float(ftol), float(xtol), float(gtol),
+            int(max_nfev))
         self._c_warm = self.kind != "ideal"
         self.all_imaged = n_clamped == 0 and n_bad == 0
         self._cstate = (x.tobytes(), bool(j_valid), rho_end)   # the buffers hold x's results

@@ -200,3 +200,24 @@ def test_plain_loops_without_scipy_blas():
     ref = calibrate(simulate(1.0, 31)[0])
     assert blas == 0 and converged
     assert mre == pytest.approx(ref.mre_px, rel=1e-6)
+
+
+@needs_kernel
+def test_compiled_branch_end_agrees_with_the_companion_matrix():
+    """The kernel's exact branch end (root isolation by the derivative's roots) equals
+    models.branch_end (companion-matrix eigenvalues) on camera-like and random polynomials,
+    including ones whose branch ends at rho_limit."""
+    from host.calibration import _kernel
+    from host.calibration.models import branch_end
+
+    rng = np.random.default_rng(0)
+    for trial in range(3000):
+        if trial % 2:
+            c = [rng.uniform(60, 200), 0.0, -10 ** rng.uniform(-4, -2), rng.normal(0, 1e-5),
+                 rng.normal(0, 1e-7)] + ([rng.normal(0, 1e-10)] if trial % 4 == 1 else [])
+        else:
+            c = [rng.uniform(0.1, 10)] + list(rng.normal(0, 1, rng.integers(1, 7))
+                                              * 10.0 ** -rng.uniform(0, 4))
+        ref = branch_end(np.array(c), 1920.0)
+        assert _kernel.branch_end(c, 1920.0) == pytest.approx(ref, rel=1e-9), c
+    assert _kernel.branch_end([100.0, 0.0, 1e-3], 1920.0) == 1920.0     # increasing everywhere
