@@ -220,4 +220,5 @@ def test_compiled_branch_end_agrees_with_the_companion_matrix():
                                               * 10.0 ** -rng.uniform(0, 4))
         ref = branch_end(np.array(c), 1920.0)
         assert _kernel.branch_end(c, 1920.0) == pytest.approx(ref, rel=1e-9), c
-    assert _kernel.branch_end([100.0, 0.0, 1e-3], 1920.0) == 1920.0     # increasing everywhere
+    assert _kernel.branch_end([100.0, 0.0, -1e-3], 1920.0) == 1920.0    # increasing everywhere
+    assert _kernel.branch_end([100.0, 0.0, 1e-3], 1920.0) == pytest.approx(1e5 ** 0.5)   # Q = 100 - 1e-3 rho^2
