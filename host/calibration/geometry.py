@@ -51,11 +51,22 @@ def R_P_B(omega_x_deg, omega_z_deg, axis_order: str = "printed"):
     """Eq. 4: R_{P_i}^B = R(X, omega_x) R(Z, omega_z) (``axis_order="printed"``), or
     R(Z, omega_z) R(X, omega_x) (``"physical"``, outer X carrying inner Z; see AXIS_ORDERS).
     Arrays broadcast -> (..., 3, 3)."""
-    if axis_order == "printed":
-        return rot_x(np.radians(omega_x_deg)) @ rot_z(np.radians(omega_z_deg))
-    if axis_order == "physical":
-        return rot_z(np.radians(omega_z_deg)) @ rot_x(np.radians(omega_x_deg))
-    raise ValueError(f"axis_order must be one of {AXIS_ORDERS}, not {axis_order!r}")
+    if axis_order not in AXIS_ORDERS:
+        raise ValueError(f"axis_order must be one of {AXIS_ORDERS}, not {axis_order!r}")
+    # the products written out (one array op per element instead of two stacked (..., 3, 3)
+    # matrices and a batched matmul; tests/calibration check them against rot_x @ rot_z)
+    wx, wz = np.broadcast_arrays(np.radians(omega_x_deg), np.radians(omega_z_deg))
+    cx, sx, cz, sz = np.cos(wx), np.sin(wx), np.cos(wz), np.sin(wz)
+    z = np.zeros_like(cx)
+    if axis_order == "printed":          # R(X, wx) R(Z, wz)
+        rows = ([cz, sz, z], [-cx * sz, cx * cz, sx], [sx * sz, -sx * cz, cx])
+    else:                                # R(Z, wz) R(X, wx)
+        rows = ([cz, sz * cx, sz * sx], [-sz, cz * cx, cz * sx], [z, -sx, cx])
+    out = np.empty(cx.shape + (3, 3))
+    for i, row in enumerate(rows):
+        for j, v in enumerate(row):
+            out[..., i, j] = v
+    return out
 
 
 def R_C_P(alpha_deg, beta_deg, phi_deg):

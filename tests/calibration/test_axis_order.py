@@ -27,6 +27,13 @@ def test_rotation_orders_differ_and_compose_as_documented():
     np.testing.assert_allclose(geometry.R_P_B(wx, wz), Rx @ Rz)
     np.testing.assert_allclose(geometry.R_P_B(wx, wz, "physical"), Rz @ Rx)
     assert not np.allclose(Rx @ Rz, Rz @ Rx)
+    # arrays (the estimator's per-row path): the written-out products equal the matrix products
+    rng = np.random.default_rng(2)
+    wxa, wza = rng.uniform(-90, 90, 50), rng.uniform(0, 360, 50)
+    Rxa, Rza = geometry.rot_x(np.radians(wxa)), geometry.rot_z(np.radians(wza))
+    np.testing.assert_allclose(geometry.R_P_B(wxa, wza), Rxa @ Rza, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(geometry.R_P_B(wxa, wza, "physical"), Rza @ Rxa, rtol=0, atol=1e-15)
+    assert geometry.R_P_B(wxa[:, None], wza[None, :5]).shape == (50, 5, 3, 3)
     with pytest.raises(ValueError):
         geometry.R_P_B(wx, wz, "sideways")
 
