@@ -34,6 +34,10 @@ def add_arguments(parser):
                         help="least-squares solver: dense = our Levenberg-Marquardt on the normal "
                              "equations (default), lm = scipy's MINPACK (reference), trf = scipy's "
                              "trust-region reflective (a robust loss always uses trf)")
+    parser.add_argument("--kernel", choices=("auto", "c", "numpy"), default="auto",
+                        help="residual/Jacobian (and dense solver) implementation: c = compiled "
+                             "(host/calibration/_kernel.c, built by pip install -e), numpy = the "
+                             "reference, auto = c when built (default)")
 
 
 def run(args) -> int:
@@ -70,7 +74,7 @@ def run(args) -> int:
                              axis_order=args.axis_order,
                              fixed_z1=args.fixed_z1, robust_loss=args.robust,
                              robust_scale_px=args.robust_scale_px, outlier_sigma=args.outlier_sigma,
-                             max_nfev=args.max_evals, method=args.solver)
+                             max_nfev=args.max_evals, method=args.solver, kernel=args.kernel)
     try:
         result = calibrate(obs, guess, opt)
     except InputError as exc:

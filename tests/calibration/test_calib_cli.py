@@ -142,5 +142,9 @@ def test_calibrate_solver_option_gives_the_same_fit(obs_csv, tmp_path):
         assert r.returncode == 0, r.stderr
         docs[solver] = json.loads(out.read_text())
     assert docs["dense"]["mre_px"] == pytest.approx(docs["lm"]["mre_px"], rel=3e-3)
+    out = tmp_path / "numpy.json"
+    r = irhs("calibrate", obs_csv, "--out", out, "--kernel", "numpy")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(out.read_text())["mre_px"] == pytest.approx(docs["dense"]["mre_px"], rel=1e-6)
     r = irhs("calibrate", obs_csv, "--out", tmp_path / "x.json", "--solver", "qr")
     assert r.returncode == 2 and "--solver" in r.stderr and "Traceback" not in r.stderr
