@@ -13,7 +13,8 @@
    ratios;
 3. Fig. 8: mean optimal RRE vs the limit sigma sqrt(p/(2n)) at every sigma, converged runs, time
    (process pool of --workers, default 2);
-4. OCamCalib files: project vs exact world2cam (px) and unproject vs cam2world over the image.
+4. OCamCalib files: project vs exact world2cam (px) and unproject vs cam2world over the image;
+5. the basin of convergence from perturbed initial guesses.
 """
 from __future__ import annotations
 
@@ -122,6 +123,37 @@ def bench_speed(repeats: int, seeds: int):
     return overall["ours"] <= 0.030 and goal >= 20.0, overall
 
 
+def bench_poor_guesses(trials: int = 50):
+    """Basin of convergence: the sigma = 0.5 px Table 2 set calibrated from guesses perturbed
+    around Table 2's (targets +-1 x scale, camera offset +-0.5 x scale, alpha/beta +-5 deg x
+    scale, phi +-20 deg x scale, u0/v0 +-10 px x scale, f +-10 % x scale; Gaussian, 1 sigma).
+    Reached = converged with an MRE within 5 % of the fit from Table 2's guess."""
+    from host.calibration.simulation import CalibrationGuess
+
+    print(f"== poor initial guesses: {trials} perturbed guesses per scale (sigma = 0.5 px data)")
+    rng = np.random.default_rng(7)
+    obs = simulate(0.5, 3)[0]
+    ref = calibrate(obs).mre_px
+    for scale in (0.5, 1.0, 2.0, 4.0):
+        reached = flagged = wrong = 0
+        for _ in range(trials):
+            g = CalibrationGuess(
+                targets=np.array([[0.0, 0.0, 10.0]] * 3) + rng.normal(0, scale, (3, 3)),
+                camera_xyz=np.array([0.0, 0.0, 1.0]) + rng.normal(0, 0.5 * scale, 3),
+                alpha_deg=rng.normal(0, 5 * scale), beta_deg=rng.normal(0, 5 * scale),
+                phi_deg=180 + rng.normal(0, 20 * scale), u0=192 + rng.normal(0, 10 * scale),
+                v0=144 + rng.normal(0, 10 * scale), f_mm=2.3 * (1 + rng.normal(0, 0.1 * scale)))
+            r = calibrate(obs, g)
+            if r.converged and r.mre_px < 1.05 * ref:
+                reached += 1
+            elif not r.converged:
+                flagged += 1
+            else:
+                wrong += 1
+        print(f"   scale {scale:>3}: reached {reached}/{trials}, not converged (reported) "
+              f"{flagged}, converged elsewhere (MRE > 1.05 x) {wrong}")
+
+
 def bench_fig8(runs: int, workers: int, sigmas: str):
     sig = parse_sigmas(sigmas)
     print(f"== Fig. 8: {len(sig)} levels x {runs} runs, {workers} worker processes")
@@ -179,6 +211,7 @@ def main(argv=None):
     results = {"noise-free": bench_noise_free()}
     results["speed <= 30 ms and >= 20x"], _ = bench_speed(a.repeats, a.seeds)
     results["ocamcalib"] = bench_ocam()
+    bench_poor_guesses()
     if not a.no_fig8:
         results["fig8"], _ = bench_fig8(runs, a.workers, a.sigmas)
     print("== summary: " + ", ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in results.items()))
