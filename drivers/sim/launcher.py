@@ -50,8 +50,9 @@ class SimHandle:
     def driver_settings(self, name: str, *, buffered: bool = False) -> tuple[str, str, dict]:
         """``(role, driver, settings)`` that connect the real driver to simulated device ``name``;
         see :func:`driver_settings_for`."""
-        opts = next(d.options() for d in self.config.devices if d.name == name)
-        return driver_settings_for(self.endpoint(name), opts, buffered=buffered)
+        ep = self.endpoint(name)          # an unknown name: KeyError listing the devices
+        opts = next((d.options() for d in self.config.devices if d.name == name), {})
+        return driver_settings_for(ep, opts, buffered=buffered)
 
     def running(self) -> bool:
         return self.process.poll() is None

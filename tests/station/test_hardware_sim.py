@@ -84,6 +84,8 @@ def test_sensor_endpoint_has_its_own_driver_settings(tmp_path):
         assert st["channel"].startswith("bufsocket://")
         # already buffered: ``buffered`` leaves the sensor's URL as it is
         assert driver_settings_for(ep, buffered=True)[2]["channel"] == ep["url"]
+        with pytest.raises(KeyError, match="no simulated device 'u9' \\(have: u\\)"):
+            sim.driver_settings("u9")
         with registry.create(role, driver, {**st, "name": "sensor"}) as sensor:
             assert sensor.identify().serial == "IRHS-DS-01"
             sensor.enter_session("programming")
