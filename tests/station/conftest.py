@@ -1,3 +1,5 @@
+import types
+
 import pytest
 
 from host.station.config import parse_config
@@ -46,3 +48,16 @@ def rig(tmp_path, loaded):
         safety.stop()
         store.close()
     events.detach()
+
+
+@pytest.fixture(autouse=True)
+def _no_reconnect_delay_on_close(monkeypatch):
+    """pyserial's ``socket://`` handler (and ``bufsocket://``, its subclass: the sensor's slcan
+    link, the SCPI supply's line) sleeps 0.3 s after every close, "in case of quick reconnects,
+    give the server some time" (serial/urlhandler/protocol_socket.py; its only use of ``time``).
+    The simulators accept an immediate reconnect, so the tests skip that courtesy delay: about
+    0.65 s per station shut-down and 0.35 s per unit change, nothing else changes (the bytes on
+    the wire, the close itself). Processes started by a test (``irhs run``) keep it."""
+    from serial.urlhandler import protocol_socket
+
+    monkeypatch.setattr(protocol_socket, "time", types.SimpleNamespace(sleep=lambda s: None))

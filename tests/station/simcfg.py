@@ -57,3 +57,10 @@ def small_config(tmp_path, **updates):
     """(LoadedConfig, its YAML text) of the small test station."""
     text = yaml.safe_dump(small_config_data(tmp_path, **updates), sort_keys=False)
     return parse_config(text, str(tmp_path / "sim_small.yaml")), text
+
+
+#: a shorter plan of the small station (7 x 6 = 42 poses instead of 7 x 8 = 56) for the tests whose
+#: assertions do not depend on the plan's size (a fault or a limit at one step, an abort): still
+#: enough for every check (51-52 fit points on units 1 and 2, limit 30; held-out points for the
+#: verification), about 1.5 s less sweep per run. ``small_config(tmp, **SHORT_PLAN)``
+SHORT_PLAN = {"pose_plan": {"omega_z": {"start_deg": 0, "stop_deg": 300, "step_deg": 60}}}

@@ -98,7 +98,7 @@ def test_signals_abort_to_the_safe_state(sims, tmp_path, signals):
     sims.control.call("reset")
     runs = tmp_path / "runs"
     p = _start(sims, runs, "--serial", "IRHS-T-0001")
-    rd = _wait_for_poses(runs, 8)
+    rd = _wait_for_poses(runs, 3)           # in the sweep (its survey part)
     for s in signals:
         p.send_signal(s)
         time.sleep(0.05)

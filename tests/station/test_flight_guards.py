@@ -16,6 +16,7 @@ from types import SimpleNamespace
 
 import pytest
 
+from drivers import registry
 from drivers.interfaces import ParameterState, StoreStatus
 from drivers.sensor_can import CanSensor
 from host import paramblock
@@ -26,7 +27,7 @@ from host.station.store import Store, new_run_id
 from sequences.eol import step_read_block
 from sequences.upload import (BLOCK_RUN_ID_CHARS, BLOCK_SW_VERSION_CHARS, block_for_result,
                               block_run_id, block_sw_version, full_run_id)
-from tests.station.simcfg import small_config
+from tests.station.simcfg import SHORT_PLAN, small_config
 from tests.station.simrig import assert_sim_safe
 
 pytestmark = pytest.mark.timeout(120)
@@ -92,12 +93,14 @@ def test_full_run_id_finds_the_one_run(tmp_path):
 from tests.station.test_sequences_sim import _run, sims, station  # noqa: E402,F401
 
 
-def _unit(st, serial):
-    """(parameter state, active block or None) of a unit, read over CAN."""
-    with st:
-        st.mount_unit(serial)
-        ps = st.hw.sensor.parameter_state()
-        blk = bytes(st.hw.sensor.read_active_block()) if ps.status is StoreStatus.VALID else None
+def _unit(sims, serial):
+    """(parameter state, active block or None) of a unit, read over CAN by the sensor driver
+    (drivers/sensor_can.py on the simulated unit's slcan port; no whole station needed)."""
+    name = next(d.name for d in sims.config.devices if d.options().get("serial") == serial)
+    role, driver, settings = sims.driver_settings(name)
+    with registry.create(role, driver, {**settings, "name": "sensor"}) as sensor:
+        ps = sensor.parameter_state()
+        blk = bytes(sensor.read_active_block()) if ps.status is StoreStatus.VALID else None
     return ps, blk
 
 
@@ -107,14 +110,14 @@ def _db(st):
 
 # ------------------------------------------------------------------------------ A6 + A9
 def test_pass_run_traceable_block_and_upload_refusals(station, sims, tmp_path):
-    st = station()
+    st = station(**SHORT_PLAN)
     rec = _run(st, UNIT1)
     assert rec.outcome is Outcome.PASS, rec.failure
     assert rec.step("parameter_limits").data["coefficient_set_stored"] is True
     names = {m.name for m in rec.step("parameter_limits").measurements}
     assert {"param.a2", "param.a3", "param.a4"} <= names            # A7: every coefficient
     assert rec.measurement("upload.precommit_mre_px").outcome is Outcome.PASS
-    _, active = _unit(st, UNIT1)
+    _, active = _unit(sims, UNIT1)
     meta = paramblock.decode(active).meta
     assert len(rec.run_id) <= 32 and meta.run_id == rec.run_id == block_run_id(rec.run_id)
     assert rec.step("upload").data["block_run_id"] == meta.run_id
@@ -133,7 +136,7 @@ def test_pass_run_traceable_block_and_upload_refusals(station, sims, tmp_path):
     up = _run(station(runs=st.runs_dir), UNIT1, "upload", state={"result_run_id": rec.run_id})
     assert up.outcome is Outcome.FAIL and up.failure.measurement == "result_sha256_match"
     assert up.step("upload").outcome is Outcome.SKIPPED
-    assert _unit(st, UNIT1)[1] == active
+    assert _unit(sims, UNIT1)[1] == active
     db.execute("UPDATE coefficient_sets SET result_json=? WHERE run_id=?", (good, rec.run_id))
     db.commit()
     db.close()
@@ -143,26 +146,26 @@ def test_pass_run_traceable_block_and_upload_refusals(station, sims, tmp_path):
     up = _run(station(runs=st.runs_dir, **tight), UNIT1, "upload",
               state={"result_run_id": rec.run_id})
     assert up.outcome is Outcome.FAIL and up.failure.measurement == "param.u0"
-    assert _unit(st, UNIT1)[1] == active
+    assert _unit(sims, UNIT1)[1] == active
 
     # untouched and within limits: uploaded, the block traceable to the upload run
     up = _run(station(runs=st.runs_dir), UNIT1, "upload", state={"result_run_id": rec.run_id})
     assert up.outcome is Outcome.PASS, up.failure
     assert up.measurement("result_run_passed").outcome is Outcome.PASS
-    _, now = _unit(st, UNIT1)
+    _, now = _unit(sims, UNIT1)
     assert paramblock.decode(now).meta.run_id == block_run_id(up.run_id)
 
     # EOL reads the block's run id back to the full id of the run that wrote it
-    eol = _run(station(runs=st.runs_dir), UNIT1, "eol")
+    eol = _run(station(runs=st.runs_dir, **SHORT_PLAN), UNIT1, "eol")
     assert eol.outcome is Outcome.PASS, eol.failure
     assert eol.step("read_block").data["calibrated_by_run_full"] == up.run_id
     assert_sim_safe(sims.control)
 
 
 def test_parameter_limit_fail_stores_nothing_and_uploads_nothing(station, sims):
-    before = _unit(station(), UNIT2)
+    before = _unit(sims, UNIT2)
     bad = {"limits": {"parameters": {"a3": {"units": "px^-2", "low": 1.0e-3, "high": 2.0e-3}}}}
-    st = station(**bad)
+    st = station(**bad, **SHORT_PLAN)
     rec = _run(st, UNIT2)
     assert rec.outcome is Outcome.FAIL and rec.failure.measurement == "param.a3"
     assert rec.step("parameter_limits").data["coefficient_set_stored"] is False
@@ -175,7 +178,7 @@ def test_parameter_limit_fail_stores_nothing_and_uploads_nothing(station, sims):
     up = _run(station(runs=st.runs_dir), UNIT2, "upload", state={"result_run_id": rec.run_id})
     assert up.outcome is not Outcome.PASS and up.upload is None
     assert "no stored calibration result" in up.failure.message
-    assert _unit(st, UNIT2) == before
+    assert _unit(sims, UNIT2) == before
     assert_sim_safe(sims.control)
 
 
@@ -183,21 +186,21 @@ def test_staged_block_verified_on_the_host_before_commit(station, sims):
     """A verification limit the fit cannot meet: the staged block is refused on the host, nothing
     is committed; the coefficient set (its own checks PASSed) is refused by the upload sequence
     because its run did not PASS."""
-    before = _unit(station(), UNIT2)
+    before = _unit(sims, UNIT2)
     strict = {"limits": {
         "verify_mre_px": {"units": "px", "high": 1.0e-6, "marginal_high": 0.5e-6},
         "verify_angular_rms_arcsec": {"units": "arcsec", "high": 2.0e-3, "marginal_high": 1.0e-3}}}
-    st = station(**strict)
+    st = station(**strict, **SHORT_PLAN)
     rec = _run(st, UNIT2)
     assert rec.outcome is Outcome.FAIL, rec.failure
     assert rec.failure.step == "upload" and rec.failure.measurement == "upload.precommit_mre_px"
     assert "not committed" in rec.failure.message
     assert rec.step("upload").data["active_block_after_failure"] in ("old", "none")
-    assert _unit(st, UNIT2) == before                               # nothing committed
+    assert _unit(sims, UNIT2) == before                               # nothing committed
     up = _run(station(runs=st.runs_dir), UNIT2, "upload", state={"result_run_id": rec.run_id})
     assert up.outcome is Outcome.FAIL and up.failure.measurement == "result_run_passed"
     assert "ended FAIL" in up.failure.message
-    assert _unit(st, UNIT2) == before
+    assert _unit(sims, UNIT2) == before
     assert_sim_safe(sims.control)
 
 
@@ -207,7 +210,7 @@ def test_verify_fail_after_commit_says_the_unit_holds_the_failed_block(station, 
     defect would: the committed block is active on the unit and the record says so loudly."""
     real = CanSensor.world2cam
     monkeypatch.setattr(CanSensor, "world2cam", lambda self, xyz: real(self, xyz) + 0.5)
-    st = station()
+    st = station(**SHORT_PLAN)
     rec = _run(st, UNIT2)
     assert rec.outcome is Outcome.FAIL and rec.failure.step == "verify"
     assert rec.failure.measurement == "verify_mre_px"
@@ -216,7 +219,7 @@ def test_verify_fail_after_commit_says_the_unit_holds_the_failed_block(station, 
     assert load_record(st.runs_dir / rec.run_id).summary["active_block_failed_verification"]
     errs = [m for k, m, d in st.log.seen if k == "error" and "FAILED verification" in m]
     assert errs and UNIT2 in errs[0] and "do not ship" in errs[0]
-    _, active = _unit(st, UNIT2)
+    _, active = _unit(sims, UNIT2)
     assert active == (st.runs_dir / rec.run_id / "block.bin").read_bytes()   # it IS active
     assert_sim_safe(sims.control)
 

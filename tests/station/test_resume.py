@@ -1,8 +1,8 @@
 """kill -9 of `irhs run` in the middle of the sweep, then `irhs run --resume RUN_ID`: it completes,
 no pose is captured twice, nothing journaled is lost, the result is the fit of exactly the
 journaled observations and equals an uninterrupted run's (within the frame noise). kill -9 after
-the parameter_limits step (before and after the upload), then resume: the coefficient set keeps
-its id and every upload refers to a stored set. Real simulators over the wire
+the parameter_limits step (before, then after the upload) and resume: the coefficient set keeps
+its id and every upload refers to it. Real simulators over the wire
 (tests/station/simcfg.py), started by the test."""
 import hashlib
 import json
@@ -21,7 +21,7 @@ from host.station.config import load_config
 from host.station.record import Outcome, load_record
 from host.station.store import Store
 from sequences.common import guess_of
-from tests.station.simcfg import small_config
+from tests.station.simcfg import SHORT_PLAN, small_config
 
 pytestmark = pytest.mark.timeout(240)
 SERIAL = "IRHS-T-0001"
@@ -37,6 +37,9 @@ def sims(tmp_path_factory):
         eps = tmp / "endpoints.json"
         eps.write_text(json.dumps({"endpoints": sim.endpoints, "control": sim.control_endpoint}))
         sim.cli = ["--config", str(cfg_file), "--sim-endpoints", str(eps)]
+        short = tmp / "sim_short.yaml"        # the same station, a shorter plan
+        short.write_text(small_config(tmp, **SHORT_PLAN)[1])
+        sim.cli_short = ["--config", str(short), "--sim-endpoints", str(eps)]
         yield sim
 
 
@@ -173,45 +176,57 @@ sys.exit(main(sys.argv[2:]))
 """
 
 
-@pytest.mark.parametrize("kill_at", ["upload", "verify"])
-def test_coefficient_set_survives_kill_9_after_parameter_limits(sims, tmp_path, kill_at):
-    """kill -9 once parameter_limits stored the coefficient set (at ``upload``: before the
-    upload; at ``verify``: after it, the upload recorded against that set), then --resume, which
-    re-runs the fit and parameter_limits from the journal: the same set, same id, is what the
-    resumed upload refers to, no upload refers to a set that is gone, and the set is the
-    result.json on disk."""
-    sims.control.call("reset")
-    runs = tmp_path / "runs"
-    p = subprocess.Popen([sys.executable, "-c", KILL_AT_STEP_CLI, kill_at, "run", *sims.cli,
-                          "--runs-dir", str(runs), "--sequence", "calibrate", "--serial", SERIAL,
-                          "--operator", "tester", "--quiet"],
+def _killed_at(step, args):
+    """``irhs <args>`` (KILL_AT_STEP_CLI) killed with SIGKILL as it starts ``step``."""
+    p = subprocess.Popen([sys.executable, "-c", KILL_AT_STEP_CLI, step, *args],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     out, err = p.communicate(timeout=120)
     assert p.returncode == -signal.SIGKILL, err
+
+
+def _sets_and_uploads(runs):
+    """(coefficient sets, uploads) of the unit in the station database of ``runs``."""
+    db = Store(runs / "station.sqlite", readonly=True)
+    try:
+        return ([(c["id"], c["run_id"], c["result_sha256"]) for c in db.coefficient_sets_of(SERIAL)],
+                [dict(u) for u in db.uploads_of(SERIAL)])
+    finally:
+        db.close()
+
+
+def test_coefficient_set_survives_kill_9_after_parameter_limits(sims, tmp_path):
+    """kill -9 after parameter_limits stored the coefficient set, twice: as the upload starts
+    (nothing uploaded yet), then, resumed, as the verification starts (the upload recorded
+    against that set). Each --resume re-runs the fit and parameter_limits from the journal: the
+    set keeps its id, every upload (the one before the second crash and the final one) refers
+    to it, and it is the result.json on disk. (Before: each resume deleted the set and stored a
+    new id, so the first upload referred to a set that was gone.)"""
+    sims.control.call("reset")
+    runs = tmp_path / "runs"
+    args = ["run", *sims.cli_short, "--runs-dir", str(runs), "--sequence", "calibrate",
+            "--serial", SERIAL, "--operator", "tester", "--quiet"]
+    _killed_at("upload", args)
     (rd,) = runs.glob("2*")
     rec = load_record(rd)
     assert rec.outcome is None and rec.step("parameter_limits").data["coefficient_set_stored"]
-    db = Store(runs / "station.sqlite", readonly=True)
-    try:
-        before = db.coefficient_set(rd.name)["id"]
-        ups = db.uploads_of(SERIAL)
-    finally:
-        db.close()
-    assert [u["coefficient_set_id"] for u in ups] == ([before] if kill_at == "verify" else [])
+    sets, ups = _sets_and_uploads(runs)
+    assert [s[1] for s in sets] == [rd.name] and ups == []
+    set_id = sets[0][0]
 
-    r = _irhs(sims, runs, "--resume", rd.name)
+    _killed_at("verify", args + ["--resume", rd.name])
+    rec = load_record(rd)
+    assert rec.outcome is None and rec.resumed == 1 and rec.step("upload").outcome is Outcome.PASS
+    again, ups = _sets_and_uploads(runs)
+    assert again == sets
+    assert [u["coefficient_set_id"] for u in ups] == [set_id]
+
+    r = _irhs_cli(sims.cli_short, runs, "--resume", rd.name)
     out, err = r.communicate(timeout=180)
     assert r.returncode == 0, err + out
     rec = load_record(rd)
-    assert rec.outcome is Outcome.PASS and rec.resumed == 1
-    db = Store(runs / "station.sqlite", readonly=True)
-    try:
-        sets = db.coefficient_sets_of(SERIAL)
-        ups = db.uploads_of(SERIAL)
-    finally:
-        db.close()
-    assert [(c["id"], c["run_id"]) for c in sets] == [(before, rd.name)]
-    assert sets[0]["result_sha256"] == hashlib.sha256((rd / "result.json").read_bytes()).hexdigest()
-    assert len(ups) == (2 if kill_at == "verify" else 1)
-    assert all(u["coefficient_set_id"] == before for u in ups)
+    assert rec.outcome is Outcome.PASS and rec.resumed == 2
+    final, ups = _sets_and_uploads(runs)
+    assert final == sets
+    assert sets[0][2] == hashlib.sha256((rd / "result.json").read_bytes()).hexdigest()
+    assert [u["coefficient_set_id"] for u in ups] == [set_id, set_id]
     assert ups[-1]["block_sha256"] == rec.upload.block_sha256

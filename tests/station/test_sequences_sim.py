@@ -17,7 +17,7 @@ from host import paramblock
 from host.station.record import Outcome, load_record, sha256_file
 from host.station.runner import Station
 from host.station.store import Store
-from tests.station.simcfg import small_config
+from tests.station.simcfg import SHORT_PLAN, small_config
 from tests.station.simrig import TriggerLog, assert_sim_safe, sigint_soon
 
 pytestmark = pytest.mark.timeout(120)
@@ -193,7 +193,7 @@ def test_lost_can_mid_sweep(station, sims):
                                    {"kind": "power_cut", "sid": 0x31, "n_byte_ops": 60}],
                          ids=["reset_during_write", "power_cut_during_commit"])
 def test_sensor_reset_during_upload(station, sims, fault):
-    st = station()
+    st = station(**SHORT_PLAN)
     st.log.on("step_start", lambda d: d.get("step") == "upload",
               lambda: sims.unit1.call("set_fault", fault=fault))
     with st:
@@ -213,7 +213,7 @@ PHASES = ["identify", "home", "heaters_on", "thermal_stability", "sweep", "calib
 
 @pytest.mark.parametrize("phase", PHASES)
 def test_ctrl_c_in_every_phase(station, sims, phase):
-    st = station()
+    st = station(**SHORT_PLAN)
     st.log.on("step_start", lambda d: d.get("step") == phase, lambda: sigint_soon(0.005))
     rec = _run(st)
     assert rec.outcome is Outcome.ABORTED
