@@ -8,7 +8,7 @@ FW_BUILD  := firmware/build
 FW_LIB    := firmware/build-lib
 JOBS      ?= 2
 
-.PHONY: all venv firmware test test-py test-fw demo bench clean
+.PHONY: all venv firmware test test-py test-fw test-kernel-san demo bench clean
 
 all: test
 
@@ -41,7 +41,20 @@ test-fw: firmware
 test-py: venv firmware
 	IRHS_REQUIRE_KERNEL=1 $(VPY) -m pytest -q
 
-test: test-fw test-py
+# The calibration kernel (host/calibration/_kernel.c) under ASan+UBSan: its tests and the
+# estimator's, loading the sanitizer build through IRHS_KERNEL_PATH.
+KSAN_DIR := build/kernel-san
+test-kernel-san: venv
+	@mkdir -p $(KSAN_DIR)
+	$(CC) -shared -fPIC -std=c99 -O1 -g -fno-omit-frame-pointer -fsanitize=address,undefined \
+	  -fno-sanitize-recover=all -I"$$($(VPY) -c 'import sysconfig; print(sysconfig.get_paths()["include"])')" \
+	  host/calibration/_kernel.c -o $(KSAN_DIR)/_kernel.so
+	IRHS_KERNEL_PATH=$(CURDIR)/$(KSAN_DIR)/_kernel.so ASAN_OPTIONS=detect_leaks=0 \
+	  LD_PRELOAD="$$($(CC) -print-file-name=libasan.so) $$($(CC) -print-file-name=libubsan.so)" \
+	  $(VPY) -m pytest -q -p no:cacheprovider tests/calibration/test_kernel.py \
+	  tests/calibration/test_calib_estimator.py
+
+test: test-fw test-kernel-san test-py
 
 demo: venv firmware
 	$(VPY) -m host.cli demo

@@ -30,10 +30,25 @@ from host.calibration.models import EquidistantModel, ScaramuzzaModel, branch_en
 from host.calibration.simulation import CalibrationGuess, Extrinsics, Observations
 from host.errors import InputError
 
-try:   # the compiled residual + Jacobian (setup.py builds it; optional)
-    from host.calibration import _kernel
-except ImportError:      # pragma: no cover - depends on the build
-    _kernel = None
+def _load_kernel():
+    """The compiled kernel (setup.py builds it; optional), or None. IRHS_KERNEL_PATH names another
+    build of it to load instead (`make test` runs the kernel tests on a sanitizer build)."""
+    import os
+    path = os.environ.get("IRHS_KERNEL_PATH")
+    if path:
+        import importlib.util
+        spec = importlib.util.spec_from_file_location("host.calibration._kernel", path)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+    try:
+        from host.calibration import _kernel as mod
+    except ImportError:      # pragma: no cover - depends on the build
+        return None
+    return mod
+
+
+_kernel = _load_kernel()
 
 RHO_SCALE_PX = 100.0   # internal scaling of the polynomial coefficients: b_i = a_i * R^(i-1)
 ROBUST_LOSSES = ("soft_l1", "huber", "cauchy", "arctan")

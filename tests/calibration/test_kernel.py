@@ -20,7 +20,11 @@ needs_kernel = pytest.mark.skipif(not kernel_available(), reason="compiled kerne
 def test_kernel_is_built():
     """The make targets build the extension; a silent fallback to numpy would hide a broken
     build (the estimator would still be right, but 1.5-2x slower). Outside make (CI=true or
-    IRHS_REQUIRE_KERNEL=1 unset) it is only reported."""
+    IRHS_REQUIRE_KERNEL=1 unset) it is only reported. Under IRHS_KERNEL_PATH the estimator must
+    have loaded that build."""
+    if os.environ.get("IRHS_KERNEL_PATH"):          # make test-kernel-san: the sanitizer build
+        from host.calibration import estimator
+        assert estimator._kernel.__file__ == os.environ["IRHS_KERNEL_PATH"]
     if os.environ.get("IRHS_REQUIRE_KERNEL") == "1":
         assert kernel_available(), "host.calibration._kernel is not built: pip install -e ."
     elif not kernel_available():
