@@ -668,7 +668,11 @@ static double lm_step(lmws_t *ws, double delta, double lam) {
     }
     if (!have_best) {
         lam = hi > 0 ? hi : 1.0;
-        while (!solve_damped(ws->As, ws->gs, lam, P, ws->L, ws->tmp, ws->p)) lam *= 10.0;
+        for (int it = 0; it < 64; it++, lam *= 10.0)
+            if (solve_damped(ws->As, ws->gs, lam, P, ws->L, ws->tmp, ws->p)) return lam;
+        /* never positive definite (not reached with a finite J^T J): steepest descent to the
+         * region's boundary */
+        for (int i = 0; i < P; i++) ws->p[i] = gnorm > 0 ? -ws->gs[i] * (delta / gnorm) : 0.0;
         return lam;
     }
     memcpy(ws->p, ws->best_p, sizeof(double) * P);

@@ -117,11 +117,14 @@ def _lm_step(As, gs, delta, lam, gauss_newton):
         lam = lam + (pn * pn / qn2) * (pn - delta) / delta
     if best is None:
         lam = hi if hi > 0 else 1.0
-        while True:
+        for _ in range(64):
             p, _ = _solve_damped(As, gs, lam)
             if p is not None:
                 return lam, p
             lam *= 10.0
+        # never positive definite (not reached with a finite J^T J): steepest descent to the
+        # region's boundary
+        return lam, (-gs * (delta / gnorm) if gnorm > 0 else np.zeros_like(gs))
     return best
 
 

@@ -226,3 +226,25 @@ def test_compiled_branch_end_agrees_with_the_companion_matrix():
         assert _kernel.branch_end(c, 1920.0) == pytest.approx(ref, rel=1e-9), c
     assert _kernel.branch_end([100.0, 0.0, -1e-3], 1920.0) == 1920.0    # increasing everywhere
     assert _kernel.branch_end([100.0, 0.0, 1e-3], 1920.0) == pytest.approx(1e5 ** 0.5)   # Q = 100 - 1e-3 rho^2
+
+
+@needs_kernel
+@pytest.mark.parametrize("kind", ["ideal", "poly"])
+def test_garbage_parameters_never_crash(kind):
+    """Random, huge, NaN and inf parameters: the kernel returns (residuals finite or the solver
+    reports 'nonfinite'/'max_nfev'), never reads or writes out of bounds (make test runs this
+    under ASan+UBSan)."""
+    _pn, pc, x0 = _pair(kind, "printed", "printed")
+    rng = np.random.default_rng(3)
+    for trial in range(150):
+        x = x0 * rng.choice([1e-300, 1e-3, 1.0, 1e3, 1e300], x0.shape) * rng.normal(1, 1, x0.shape)
+        if trial % 5 == 0:
+            x[rng.integers(len(x))] = rng.choice([np.nan, np.inf, -np.inf])
+        pc.reset_warm_start()
+        r = pc.residual(x)
+        J = pc.jacobian_t(x)
+        assert r.shape == (2 * pc.n,) and J.shape == (pc.nx, 2 * pc.n)
+        if trial % 10 == 0:
+            res = pc.solve_lm(x, 1e-12, 1e-12, 3e-4, 50)
+            assert res.status in ("gtol", "ftol", "xtol", "ftol+xtol", "zero", "max_nfev",
+                                  "stalled", "nonfinite")
