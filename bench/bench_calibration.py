@@ -14,7 +14,7 @@
 3. Fig. 8: mean optimal RRE vs the limit sigma sqrt(p/(2n)) at every sigma, converged runs, time
    (process pool of --workers, default 2);
 4. OCamCalib files: project vs exact world2cam (px) and unproject vs cam2world over the image;
-5. the basin of convergence from perturbed initial guesses.
+5. the basin of convergence from perturbed initial guesses; how often order selection finds N.
 """
 from __future__ import annotations
 
@@ -154,6 +154,27 @@ def bench_poor_guesses(trials: int = 50):
               f"{flagged}, converged elsewhere (MRE > 1.05 x) {wrong}")
 
 
+def bench_order_selection(seeds: int = 20):
+    """How often select_order (held-out poses, one-standard-error rule) picks Table 2's true
+    N = 4, for both axis orders of the pose plan."""
+    import collections
+    from dataclasses import replace
+
+    from host.calibration.estimator import select_order
+    from host.calibration.simulation import TABLE2_TRUE_EXTRINSICS
+
+    print(f"== order selection by held-out poses (truth N = 4, {seeds} data sets each)")
+    for axis in ("printed", "physical"):
+        for sigma in (0.1, 0.5, 1.0):
+            chosen = collections.Counter()
+            for seed in range(seeds):
+                obs = simulate(sigma, 500 + seed, extrinsics=replace(
+                    TABLE2_TRUE_EXTRINSICS, axis_order=axis))[0]
+                chosen[select_order(obs, options=CalibrationOptions(axis_order=axis)).chosen] += 1
+            print(f"   {axis:<8} plan, sigma {sigma:.1f} px: chosen N "
+                  + ", ".join(f"{n}: {c}" for n, c in sorted(chosen.items())))
+
+
 def bench_fig8(runs: int, workers: int, sigmas: str):
     sig = parse_sigmas(sigmas)
     print(f"== Fig. 8: {len(sig)} levels x {runs} runs, {workers} worker processes")
@@ -212,6 +233,7 @@ def main(argv=None):
     results["speed <= 30 ms and >= 20x"], _ = bench_speed(a.repeats, a.seeds)
     results["ocamcalib"] = bench_ocam()
     bench_poor_guesses()
+    bench_order_selection()
     if not a.no_fig8:
         results["fig8"], _ = bench_fig8(runs, a.workers, a.sigmas)
     print("== summary: " + ", ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in results.items()))
