@@ -65,6 +65,21 @@ def branch_end(poly_full, rho_max):
     return float(min(real.min(), rho_max)) if real.size else float(rho_max)
 
 
+def shape_failure_rho(P, rho_corner: float, samples: int = 257) -> float | None:
+    """The model-shape rule of firmware/PROTOCOL.md, the one implementation on the host: theta(rho)
+    = atan2(rho, P(rho)) (``P`` a callable, the looking-along-+Z polynomial) finite and strictly
+    increasing at ``samples`` equally spaced rho in [0, rho_corner]. None if kept, else the first
+    sampled rho where it fails (used by RESULT.json loading, the block checks and OCamCalib file
+    loading)."""
+    rho = np.linspace(0.0, float(rho_corner), samples)
+    with np.errstate(all="ignore"):
+        Pr = P(rho)
+        theta = np.arctan2(rho, Pr)
+        bad = ~np.isfinite(Pr) | ~np.isfinite(theta)
+        bad[1:] |= ~(np.diff(theta) > 0)
+    return float(rho[int(np.argmax(bad))]) if bad.any() else None
+
+
 def _theta_lut(poly_full, rho_max):
     """(rho, theta) samples of theta(rho) = atan2(rho, P(rho)) on its first increasing branch
     (0 .. :func:`branch_end`)."""
@@ -292,18 +307,12 @@ class ScaramuzzaModel:
         [0, rho_corner], rho_corner the largest |(u', v')| of the four outer image corners of a
         ``width`` x ``height`` sensor (default: the model's), so that every pixel has exactly one
         ray. Returns None if the model keeps the rule, else the first sampled rho (px) where it
-        fails. The one implementation of the rule on the host (RESULT.json loading, block checks)."""
+        fails (see :func:`shape_failure_rho`)."""
         w = self.width if width is None else width
         h = self.height if height is None else height
         corners = np.array([(-0.5, -0.5), (w - 0.5, -0.5), (-0.5, h - 0.5), (w - 0.5, h - 0.5)])
         up, vp = self.from_pixels(corners[:, 0], corners[:, 1])
-        rho = np.linspace(0.0, float(np.max(np.hypot(up, vp))), samples)
-        with np.errstate(all="ignore"):
-            P = self.P(rho)
-            theta = np.arctan2(rho, P)
-            bad = ~np.isfinite(P) | ~np.isfinite(theta)
-            bad[1:] |= ~(np.diff(theta) > 0)
-        return float(rho[int(np.argmax(bad))]) if bad.any() else None
+        return shape_failure_rho(self.P, float(np.max(np.hypot(up, vp))), samples)
 
     def unproject(self, uv):
         uv = np.atleast_2d(np.asarray(uv, float))
@@ -394,6 +403,19 @@ class OCamModel:
 
     def _poly_full(self):  # P = -ss in the looking-along-+Z convention of the shared core
         return -np.asarray(self.ss, float)
+
+    def shape_failure_rho(self, samples: int = 257) -> float | None:
+        """The model-shape rule (:func:`shape_failure_rho`) over this model's image: P = -ss up to
+        the largest rho of the four outer pixel corners."""
+        corners = np.array([(-0.5, -0.5), (self.width - 0.5, -0.5), (-0.5, self.height - 0.5),
+                            (self.width - 0.5, self.height - 0.5)])          # (u, v)
+        row, col = corners[:, 1], corners[:, 0]
+        invdet = 1.0 / (self.c - self.d * self.e)
+        xp = invdet * ((row - self.xc) - self.d * (col - self.yc))
+        yp = invdet * (-self.e * (row - self.xc) + self.c * (col - self.yc))
+        poly = self._poly_full()
+        return shape_failure_rho(lambda r: _polyval(r, poly), float(np.max(np.hypot(xp, yp))),
+                                 samples)
 
     def _lut_get(self):
         return _cached_lut(self, self._poly_full())

@@ -365,7 +365,17 @@ def parse_ocam_txt(text: str, path="calib_results.txt") -> OCamModel:
     if c - d * e == 0:
         raise InputError("singular affine (c - d e = 0)", path=path, line=data[3][0],
                          field="affine", value=f"{c} {d} {e}")
-    return OCamModel(xc, yc, c, d, e, ss, int(w), int(h), invpol)
+    model = OCamModel(xc, yc, c, d, e, ss, int(w), int(h), invpol)
+    r = model.shape_failure_rho()
+    if r is not None:          # the same rule as RESULT.json's: one ray per pixel
+        with np.errstate(all="ignore"):
+            terms = np.abs(np.asarray(ss) * r ** np.arange(len(ss), dtype=float))
+        j = int(np.nanargmax(np.where(np.isfinite(terms), terms, np.inf)))
+        raise InputError(f"the field angle must be finite and increasing over the whole image "
+                         f"(firmware/PROTOCOL.md model-shape rule); it fails at rho = {r:.4g} px, "
+                         f"where ss{j} rho^{j} dominates", path=path, line=data[0][0],
+                         field=f"ss{j}", value=ss[j])
+    return model
 
 
 def format_ocam_txt(model: OCamModel) -> str:

@@ -114,6 +114,19 @@ def test_ocam_txt_errors():
         parse_ocam_txt(good.replace("-7.4e+02", "7.4e+02"), "c.txt")
     with pytest.raises(InputError, match="c.txt:3.*not a number"):
         parse_ocam_txt(good.replace("630.1", "x630"), "c.txt")
+    # the model-shape rule (one ray per pixel), as for RESULT.json: ss2 = +8.8e-3 makes
+    # -ss(rho) turn over inside the image, so theta(rho) stops increasing
+    with pytest.raises(InputError, match=r"c.txt:1, field 'ss\d'.*model-shape rule"):
+        parse_ocam_txt(good.replace("8.8e-04", "-8.8e-03"), "c.txt")
+
+
+def test_ocam_shape_rule_holds_for_the_real_files():
+    from calib_reference import OCAM_FILES
+    from host.calibration.obsio import load_model
+
+    for f in OCAM_FILES:
+        m = load_model(f)
+        assert m.shape_failure_rho() is None
 
 
 def test_result_to_ocam_txt_from_text_document_result_or_model():
