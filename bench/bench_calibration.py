@@ -134,7 +134,7 @@ def bench_poor_guesses(trials: int = 50):
     rng = np.random.default_rng(7)
     obs = simulate(0.5, 3)[0]
     ref = calibrate(obs).mre_px
-    for scale in (0.5, 1.0, 2.0, 4.0):
+    for scale in (0.5, 1.0, 2.0, 4.0, 6.0, 8.0):
         reached = flagged = wrong = 0
         for _ in range(trials):
             g = CalibrationGuess(

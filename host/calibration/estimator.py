@@ -101,6 +101,7 @@ class CalibrationOptions:
     xtol: float = 1e-12
     gtol: float = 3e-4
     max_nfev: int = 5000
+    restart_step1_mre_px: float | None = 10.0   # None: never restart step 1 (see calibrate)
     kernel: str = "auto"                 # KERNELS: "c" compiled, "numpy" reference, "auto" c if built
 
 
@@ -833,6 +834,30 @@ def geometry_warnings(ex: Extrinsics, fixed_z1: float) -> list:
     return out
 
 
+def mirror_ideal(ex: Extrinsics, ideal: EquidistantModel):
+    """The exact twin of an ideal-model solution: (f, alpha, beta, phi, t) and (-f, -alpha,
+    -beta, phi + 180 deg, t') project every point to the same pixel, because
+    R(Z, pi) R(Y, b) R(X, a) R(Z, phi) = R(Y, -b) R(X, -a) R(Z, phi + pi) and R(Z, pi) flips the
+    signs of x and y in the camera frame, as -f does; t' = (-tx, -ty, tz) for the printed offset
+    form (t in the camera frame), t' = t for the correct one. Step 1 sometimes ends at f < 0 from
+    a poor guess of phi; its twin with f > 0 is the start step 2 needs."""
+    t = np.asarray(ex.camera_xyz, float).copy()
+    if ex.offset_form == "printed":
+        t[:2] = -t[:2]
+    phi = float(ex.phi_deg) + 180.0
+    phi = (phi + 180.0) % 360.0 - 180.0 if abs(phi) > 180.0 else phi
+    twin = replace(ex, camera_xyz=t, alpha_deg=-float(ex.alpha_deg),
+                   beta_deg=-float(ex.beta_deg), phi_deg=phi)
+    return twin, EquidistantModel(ideal.u0, ideal.v0, -ideal.f_px, ideal.width, ideal.height)
+
+
+def _step1_mre(prob: _Problem, res) -> float:
+    """MRE (px, Eq. 21) of the ideal-model fit at ``res.x`` (inf when not finite)."""
+    r = prob.residual(res.x)
+    m = math.sqrt(float(r @ r) / len(r))
+    return m if math.isfinite(m) else math.inf
+
+
 def _robust_outliers(res_px: np.ndarray, threshold_sigma: float):
     comp = res_px.ravel()
     sigma = 1.4826 * np.median(np.abs(comp - np.median(comp)))
@@ -885,7 +910,28 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
     _check_rank(p1, _generic_point(p1, x1), "step 1")
     loss = opt.robust_loss
     res1, hist1 = _solve(p1, x1, opt, loss, opt.robust_scale_step1_px)
+    restart_note = ""
+    mre1 = _step1_mre(p1, res1)
+    if opt.restart_step1_mre_px is not None and not (res1.success and
+                                                     mre1 <= opt.restart_step1_mre_px):
+        # a gross error of the guess (the camera's roll phi off by ~90 deg or more leaves step 1
+        # in a wrong basin): also start from phi + 90, - 90, + 180 and keep the best fit
+        best = (mre1 if res1.success else math.inf, res1, hist1, 0.0)
+        for dphi in (90.0, -90.0, 180.0):
+            xr = p1.pack(replace(ex0, phi_deg=ex0.phi_deg + dphi),
+                         EquidistantModel(guess.u0, guess.v0, guess.f_px, W, H))
+            r, h = _solve(p1, xr, opt, loss, opt.robust_scale_step1_px)
+            m = _step1_mre(p1, r)
+            if r.success and m < best[0]:
+                best = (m, r, h, dphi)
+        if best[3] != 0.0:
+            restart_note = (f" step 1 restarted: the guess ended at MRE {mre1:.3g} px, phi "
+                            f"{best[3]:+.0f} deg from the guess at {best[0]:.3g} px;")
+            res1, hist1 = best[1], best[2]
     ex1, ideal = p1.unpack(res1.x)
+    if ideal.f_px < 0:                  # the ideal model's mirror: the same fit with f > 0
+        ex1, ideal = mirror_ideal(ex1, ideal)
+        restart_note += " step 1 ended at f < 0: mapped to its mirror (f, alpha, beta, phi + 180);"
 
     # step 2: polynomial from the ideal model over the observed field
     th = p1.field_angles(res1.x)
@@ -903,7 +949,7 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
     res3, hist3 = _solve(p3, x3, opt, loss, opt.robust_scale_px)
     converged = bool(res1.success and res3.success)
     iterations = len(hist1) + len(hist3) - 2
-    message = f"step 1: {res1.message} step 3: {res3.message}"
+    message = f"step 1: {res1.message}{restart_note} step 3: {res3.message}"
     inliers = np.ones(len(observations), bool)
     outliers = []
     if loss is not None:

@@ -73,7 +73,10 @@ def test_wrong_axis_order_does_not_fit():
     """A config that names the wrong order must show up as a bad fit, not pass silently."""
     noisy, _clean = simulation.simulate(0.1, 1, extrinsics=PHYSICAL)
     r = calibrate(noisy, TABLE2_GUESS, CalibrationOptions(axis_order="printed"))
-    assert r.mre_px > 1.0
+    # a large MRE, or no finite MRE at all (points the fitted model cannot image) and then
+    # converged = False: either way the station's fit limits FAIL it
+    assert not r.mre_px <= 1.0
+    assert r.converged is False or r.mre_px > 1.0
 
 
 def test_result_json_round_trips_axis_order(tmp_path):

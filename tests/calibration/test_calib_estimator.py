@@ -260,3 +260,43 @@ def test_fused_residual_follows_the_models_first_branch():
     assert not prob.all_imaged
     both = np.concatenate([imaged, imaged])
     assert np.allclose(fused[both], api[both], atol=1e-9)
+
+
+@pytest.mark.parametrize("form", ["printed", "correct"])
+@pytest.mark.parametrize("axis", ["printed", "physical"])
+def test_mirror_of_the_ideal_model_projects_identically(form, axis):
+    from host.calibration.estimator import mirror_ideal, predict_uv
+    from host.calibration.models import EquidistantModel
+
+    ex = replace(TABLE2_TRUE_EXTRINSICS, offset_form=form, axis_order=axis, alpha_deg=-7.0,
+                 beta_deg=3.0, phi_deg=150.0, camera_xyz=np.array([0.3, -0.5, 1.0]))
+    obs = simulate(0.0, 0, extrinsics=ex)[1]
+    ideal = EquidistantModel(190.0, 140.0, 135.0, 384, 288)
+    twin_ex, twin = mirror_ideal(ex, ideal)
+    assert twin.f_px == -135.0 and twin_ex.phi_deg == pytest.approx(-30.0)
+    assert np.allclose(predict_uv(ideal, ex, obs), predict_uv(twin, twin_ex, obs), atol=1e-9)
+    back_ex, back = mirror_ideal(twin_ex, twin)
+    assert back.f_px == 135.0 and back_ex.phi_deg == pytest.approx(150.0)
+    assert np.allclose(back_ex.camera_xyz, ex.camera_xyz)
+
+
+@pytest.mark.parametrize("dphi,remedy", [(100.0, None), (150.0, "mirror"), (-120.0, "restarted")])
+def test_grossly_wrong_roll_guess_still_converges(dphi, remedy):
+    """A guess with the camera roll phi off by 100-150 deg (and other errors): step 1 lands at
+    the mirror solution f < 0 (mapped to its twin) or in a wrong basin (MRE > 10 px: restarted
+    from phi + 90, - 90, + 180); calibrate reaches the fit from Table 2's guess and says what it
+    did in the message."""
+    from host.calibration.simulation import CalibrationGuess
+
+    noisy, _ = simulate(0.5, 3)
+    ref = calibrate(noisy)
+    g = CalibrationGuess(phi_deg=180.0 + dphi, alpha_deg=-10.0, beta_deg=8.0, u0=170.0, v0=160.0,
+                         f_mm=2.0)
+    res = calibrate(noisy, g)
+    assert res.converged and res.intrinsics.a[0] > 0
+    assert res.mre_px == pytest.approx(ref.mre_px, rel=2e-3)
+    assert ("restarted" in res.message) == (remedy == "restarted")
+    assert ("mirror" in res.message) == (remedy == "mirror")
+    if remedy == "restarted":         # without the restart it stays in the wrong basin
+        plain = calibrate(noisy, g, CalibrationOptions(restart_step1_mre_px=None))
+        assert plain.mre_px > 10.0
