@@ -77,6 +77,8 @@ class Station:
         self.endpoints = None
         self._mounted = None       # simulated station: the sim device the sensor driver talks to
         self._restore_signals = None   # the previous SIGTERM/SIGHUP/SIGUSR1 handlers
+        #: a unit's run ended ABORTED (the operator's abort is recorded; irhs run exits 130)
+        self.aborted = False
 
     # ------------------------------------------------------------------------------ lifecycle
     def __enter__(self) -> "Station":
@@ -92,10 +94,12 @@ class Station:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         deferred = self.close()
-        if exc_type is None:
+        if exc_type is None and not self.aborted:
             # a Ctrl-C / SIGTERM / SIGHUP that came while the station shut down was deferred
             # until the safe state was reached; it ends the block now (exit 130 in irhs run)
-            # instead of being lost. An exception already on its way out is not replaced.
+            # instead of being lost. Not when an exception is already on its way out (it is not
+            # replaced), nor after a run ended ABORTED (the abort is recorded and the caller
+            # sees it: e.g. the second Ctrl-C of a double Ctrl-C landing here).
             deferred.raise_received()
 
     def _start(self):
@@ -224,7 +228,8 @@ class Station:
             self.mount_unit(rec.dut_id)
             eng = Engine(self.cfg, rec, rd, hw=self.hw, safety=self.safety, events=self.events,
                          store=self.store, clock=self.clock, state=dict(state or {}))
-            eng.run(mod.steps())
+            if eng.run(mod.steps()) is Outcome.ABORTED:
+                self.aborted = True
         finally:
             self.events.detach()
         self._reports_of_run(rd)

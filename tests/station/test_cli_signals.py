@@ -163,6 +163,22 @@ def test_signal_during_the_final_close_is_exit_130_after_the_safe_state(sims, tm
     assert load_record(rd).outcome is Outcome.FAIL          # the run itself is complete
 
 
+def test_ctrl_c_during_the_final_close_after_an_aborted_run_keeps_the_summary(sims, tmp_path):
+    """Ctrl-C in the sweep (the run ends ABORTED), the second Ctrl-C in the final Station.close:
+    exit 130 from the ABORTED run, whose summary is still printed (the deferred second Ctrl-C is
+    not raised over it)."""
+    sims.control.call("reset")
+    runs = tmp_path / "runs"
+    p = _start(sims, runs, "--serial", "IRHS-T-0001", hook=["shut-down", "SIGINT"])
+    rd = _wait_for_poses(runs, 3)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130, (p.returncode, err)
+    assert "ABORTED" in out and "batch: 0/1 PASS" in out and "Traceback" not in err
+    assert_sim_safe(sims.control)
+    assert load_record(rd).outcome is Outcome.ABORTED
+
+
 def test_bad_serials_file_is_exit_2(sims, tmp_path):
     f = tmp_path / "serials.txt"
     f.write_text("IRHS-T-0001\nthis has spaces\n")
