@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -18,6 +19,7 @@ from drivers.sim.launcher import start_simulators
 from host.calibration.estimator import calibrate
 from host.calibration.obsio import read_obs_csv
 from host.station.config import load_config
+from host.station.plan import build_plan
 from host.station.record import Outcome, load_record
 from host.station.store import Store
 from sequences.common import guess_of
@@ -25,21 +27,20 @@ from tests.station.simcfg import SHORT_PLAN, small_config
 
 pytestmark = pytest.mark.timeout(240)
 SERIAL = "IRHS-T-0001"
+#: poses of the plan these tests run (the small station's, shortened: SHORT_PLAN)
+N_POSES = len(build_plan(small_config(Path("/nonexistent"), **SHORT_PLAN)[0].config.pose_plan))
 
 
 @pytest.fixture(scope="module")
 def sims(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sim")
-    loaded, text = small_config(tmp)
+    loaded, text = small_config(tmp, **SHORT_PLAN)
     cfg_file = tmp / "sim_small.yaml"
     cfg_file.write_text(text)
     with start_simulators(loaded.config.simulator) as sim:
         eps = tmp / "endpoints.json"
         eps.write_text(json.dumps({"endpoints": sim.endpoints, "control": sim.control_endpoint}))
         sim.cli = ["--config", str(cfg_file), "--sim-endpoints", str(eps)]
-        short = tmp / "sim_short.yaml"        # the same station, a shorter plan
-        short.write_text(small_config(tmp, **SHORT_PLAN)[1])
-        sim.cli_short = ["--config", str(short), "--sim-endpoints", str(eps)]
         yield sim
 
 
@@ -93,7 +94,7 @@ def test_kill_9_mid_sweep_then_resume(sims, tmp_path):
     assert not any(h["output_on"] for h in sims.control.state()["heaters"].values())
     journal = _journal(rd)
     captured = [e["pose"] for e in journal if e["kind"] in ("pose_captured", "pose_skipped")]
-    assert len(captured) == len(set(captured)) == 56, "a pose was captured twice"
+    assert len(captured) == len(set(captured)) == N_POSES, "a pose was captured twice"
     after = {e["pose"]: e for e in journal if e["kind"] == "pose_captured"}
     for e in before:                                 # journaled before the crash: kept as is
         assert after[e["pose"]]["rows"] == e["rows"]
@@ -128,7 +129,7 @@ def test_resume_with_fresh_simulators(tmp_path):
     they go with it, so `--resume` starts fresh ones (table not homed, heaters cold and off, the
     unit just powered up): hardware state is re-established and the sweep continues with the
     poses not yet captured, the journaled ones kept as they are."""
-    loaded, text = small_config(tmp_path)
+    loaded, text = small_config(tmp_path, **SHORT_PLAN)
     cfg_file = tmp_path / "sim_small.yaml"
     cfg_file.write_text(text)
     runs = tmp_path / "runs"
@@ -148,7 +149,7 @@ def test_resume_with_fresh_simulators(tmp_path):
     assert rec.step("sweep").data["resumed_with_poses"] >= len(before)
     journal = _journal(rd)
     captured = [e["pose"] for e in journal if e["kind"] in ("pose_captured", "pose_skipped")]
-    assert len(captured) == len(set(captured)) == 56, "a pose was captured twice"
+    assert len(captured) == len(set(captured)) == N_POSES, "a pose was captured twice"
     after = {e["pose"]: e for e in journal if e["kind"] == "pose_captured"}
     for e in before:
         assert after[e["pose"]]["rows"] == e["rows"]
@@ -203,7 +204,7 @@ def test_coefficient_set_survives_kill_9_after_parameter_limits(sims, tmp_path):
     new id, so the first upload referred to a set that was gone.)"""
     sims.control.call("reset")
     runs = tmp_path / "runs"
-    args = ["run", *sims.cli_short, "--runs-dir", str(runs), "--sequence", "calibrate",
+    args = ["run", *sims.cli, "--runs-dir", str(runs), "--sequence", "calibrate",
             "--serial", SERIAL, "--operator", "tester", "--quiet"]
     _killed_at("upload", args)
     (rd,) = runs.glob("2*")
@@ -220,7 +221,7 @@ def test_coefficient_set_survives_kill_9_after_parameter_limits(sims, tmp_path):
     assert again == sets
     assert [u["coefficient_set_id"] for u in ups] == [set_id]
 
-    r = _irhs_cli(sims.cli_short, runs, "--resume", rd.name)
+    r = _irhs_cli(sims.cli, runs, "--resume", rd.name)
     out, err = r.communicate(timeout=180)
     assert r.returncode == 0, err + out
     rec = load_record(rd)
