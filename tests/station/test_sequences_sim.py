@@ -127,7 +127,7 @@ def test_batch_of_two_units_passes_and_stores_everything(station, sims, tmp_path
     assert rec.outcome is Outcome.PASS and rec.upload.result_run_id == recs[0].run_id
 
     # eol on the calibrated unit: verification only, no upload
-    rec = _run(station(runs=st.runs_dir), UNIT1, "eol")
+    rec = _run(station(runs=st.runs_dir, **SHORT_PLAN), UNIT1, "eol")
     assert rec.outcome is Outcome.PASS, rec.failure
     assert rec.upload is None and rec.summary["verify_mre_px"] < 0.35
     assert_sim_safe(sims.control)
