@@ -46,8 +46,9 @@ test-py: venv firmware
 KSAN_DIR := build/kernel-san
 test-kernel-san: venv
 	@mkdir -p $(KSAN_DIR)
-	$(CC) -shared -fPIC -std=c99 -O1 -g -fno-omit-frame-pointer -fsanitize=address,undefined \
-	  -fno-sanitize-recover=all -I"$$($(VPY) -c 'import sysconfig; print(sysconfig.get_paths()["include"])')" \
+	$(CC) -shared -fPIC -std=c99 -O1 -g -fno-omit-frame-pointer \
+	  -fsanitize=address,undefined,float-cast-overflow -fno-sanitize-recover=all \
+	  -I"$$($(VPY) -c 'import sysconfig; print(sysconfig.get_paths()["include"])')" \
 	  host/calibration/_kernel.c -o $(KSAN_DIR)/_kernel.so
 	IRHS_KERNEL_PATH=$(CURDIR)/$(KSAN_DIR)/_kernel.so ASAN_OPTIONS=detect_leaks=0 \
 	  LD_PRELOAD="$$($(CC) -print-file-name=libasan.so) $$($(CC) -print-file-name=libubsan.so)" \

@@ -21,6 +21,9 @@
 #include <string.h>
 
 #define MAX_COEF 32
+#ifndef KERNEL_SOURCE_SHA256          /* setup.py passes the sha256 of this file */
+#define KERNEL_SOURCE_SHA256 "unknown"
+#endif
 #define RHO_SCALE_PX 100.0
 #define ROOT_MAX_STEPS 100
 
@@ -78,8 +81,8 @@ static double solve_root(const double *c, int nc, double z, double r, double sta
     double P_end, dP_end;
     horner2(c, nc, rho_end, &P_end, &dP_end);
     if (!(c[0] * r > 0.0 && rho_end * z - P_end * r >= 0.0)) {
-        /* no bracket (a0 <= 0: not a camera model; happens only far from a solution): plain
-         * Newton from the start, as the numpy reference, so both give the same residuals */
+        /* no bracket: a ray on the optical axis (r = 0, root 0) or rounding at the branch end
+         * (a0 <= 0 never gets here: eval_core makes those points bad): plain Newton */
         for (int it = 0; it < 10; it++) {
             double P, dP;
             horner2(c, nc, rho, &P, &dP);
@@ -199,7 +202,14 @@ static int parse_problem(problem_t *P, double z1, int K, int correct, PyObject *
     P->uv = P->bufs[2].b.buf;
     P->rho_buf = P->bufs[3].b.buf;
     const double *bnd = P->bufs[1].b.buf;
-    for (int kk = 0; kk <= K; kk++) P->bounds[kk] = (long)bnd[kk];
+    for (int kk = 0; kk <= K; kk++) {      /* whole numbers in [0, n], checked before the cast */
+        double b = bnd[kk];
+        if (!(b >= 0.0 && b <= (double)n && b == floor(b))) {
+            PyErr_SetString(PyExc_ValueError, "bounds must be whole row numbers in [0, n]");
+            return 0;
+        }
+        P->bounds[kk] = (long)b;
+    }
     for (int kk = 0; kk < K; kk++)
         if (P->bounds[kk] > P->bounds[kk + 1]) P->bounds[K] = -1;
     if (P->bounds[0] != 0 || P->bounds[K] != n) {
@@ -286,8 +296,10 @@ static double branch_end_c(const double *c, int nc, double rho_limit) {
 }
 
 /* Residuals (and J when ``JT`` is not NULL) at ``x``. ``rho_end`` > 0: the branch end; <= 0:
- * certify one from the previous roots (see evaluate's doc). Returns the status (0 done; 1 a ray
- * past the certified bound; 2 no bound certified); the branch end used in *rho_end_out. */
+ * certify one from the previous roots (see evaluate's doc), else the exact one. Returns 0; the
+ * branch end used in *rho_end_out. A polynomial with a0 <= 0 is not a camera model (P(0) <= 0:
+ * the optical axis does not look forwards): every point is then a bad point, as in the numpy
+ * reference. */
 static int eval_core(const problem_t *P, const double *x, double rho_end, int warm, int roots_exact,
                      double *res, double *JT, double *rho_end_out, int *n_clamped_out,
                      int *n_bad_out) {
@@ -297,7 +309,7 @@ static int eval_core(const problem_t *P, const double *x, double rho_end, int wa
     const double *RpbT = P->RpbT, *uv = P->uv, *psc = P->psc;
     const int *col_target = P->col_target, *col_comp = P->col_comp;
     double *rho_buf = P->rho_buf;
-    roots_exact = roots_exact && warm && rho_end > 0.0;
+    roots_exact = roots_exact && warm && (!poly || rho_end > 0.0);
     const int nc = poly ? npsc + 1 : 0;                  /* a0, 0, a2..aN */
     double c[MAX_COEF];
     double tg[3 * MAX_TARGETS];
@@ -320,10 +332,13 @@ static int eval_core(const problem_t *P, const double *x, double rho_end, int wa
     double th_end = 0.0;
     *rho_end_out = rho_end;
     *n_clamped_out = *n_bad_out = 0;
+    int all_bad = 0;
     if (poly) {
         c[0] = ip[4] * psc[0];
         c[1] = 0.0;
         for (int j = 1; j < npsc; j++) c[j + 1] = ip[4 + j] * psc[j];
+        all_bad = !(c[0] > 0.0);
+        if (all_bad) rho_end = P->rho_limit;
         if (!(rho_end > 0.0)) {                 /* certify a bound from the previous roots */
             double rmax = 0.0;
             for (Py_ssize_t i = 0; i < n; i++) if (rho_buf[i] > rmax) rmax = rho_buf[i];
@@ -360,7 +375,8 @@ restart:
                     if (!correct) Xc[l] -= t[l];
                 }
                 const double xx = Xc[0], yy = Xc[1], zz = Xc[2];
-                const double r = sqrt(xx * xx + yy * yy);
+                double r = sqrt(xx * xx + yy * yy);
+                if (!(r > 1e-150 && r < 1e150)) r = hypot(xx, yy);   /* no over/underflow */
                 /* theta <= th_end  <=>  sin(th_end - theta) >= 0 (both in [0, pi]) */
                 const int inside = zz * sin_end - r * cos_end >= 0.0;
                 if (pass == 0) {
@@ -384,8 +400,9 @@ restart:
                 const double inv_r = 1.0 / (r > 1e-300 ? r : 1e-300);
                 const double cx = xx * inv_r, sy = yy * inv_r;
                 double rho;
-                int ok = 1;
-                if (!poly) {
+                if (all_bad) {
+                    rho = 0.0;
+                } else if (!poly) {
                     rho = f_px * theta;
                     rho_buf[i] = theta;
                 } else if (inside) {
@@ -393,14 +410,13 @@ restart:
                     rho = roots_exact ? start : solve_root(c, nc, zz, r, start, rho_end, tol);
                 } else {
                     rho = rho_end;
-                    ok = 0;
                     n_clamped++;
                 }
                 if (poly) rho_buf[i] = rho;
                 const double up = rho * cx, vp = rho * sy;
                 double ru = k * up + s * vp + u0 - uv[i];
                 double rv = vp + v0 - uv[n + i];
-                int bad = !(isfinite(ru) && isfinite(rv));
+                int bad = all_bad || !(isfinite(ru) && isfinite(rv));
                 if (bad) {     /* keep residuals finite (never happens near a solution) */
                     ru = 1e3 + u0 - uv[i];
                     rv = 1e3 + v0 - uv[n + i];
@@ -408,7 +424,6 @@ restart:
                 }
                 res[i] = ru;
                 res[n + i] = rv;
-                (void)ok;
                 if (!JT) continue;
 #define J(p, comp) JT[((long)(comp) * n + i) * nx + (p)]     /* J (2n, P), row-major */
                 if (bad) {
@@ -534,6 +549,11 @@ static dgemv_t blas_dgemv = NULL;
 
 /* A = J^T J (P x P, full) and g = J^T r for J (m, P) row-major. */
 static void normal_equations(const double *J, const double *r, int m, int P, double *A, double *g) {
+    if (m == 0 || P == 0) {
+        memset(A, 0, sizeof(double) * (size_t)P * P);
+        memset(g, 0, sizeof(double) * (size_t)P);
+        return;
+    }
     if (blas_dsyrk && blas_dgemv) {
         /* J row-major (m, P) is J^T column-major (P, m): A = J^T (J^T)^T, g = J^T r */
         char uplo = 'U', trans = 'N';
@@ -706,64 +726,38 @@ PyDoc_STRVAR(lm_solve_doc,
 "sum of squares; ``history`` the sum of squares at every accepted iterate; ``status`` a key of\n"
 "lm.MESSAGES.");
 
-static PyObject *lm_solve(PyObject *self, PyObject *args) {
-    PyObject *ox, *oR, *ob, *ouv, *opsc, *orho, *ores, *oJ;
-    double z1, rho_limit, ftol, xtol, gtol;
-    int K, correct, max_nfev;
-    if (!PyArg_ParseTuple(args, "OdipOOOOdOOOdddi", &ox, &z1, &K, &correct, &oR, &ob, &ouv, &opsc,
-                          &rho_limit, &orho, &ores, &oJ, &ftol, &xtol, &gtol, &max_nfev))
-        return NULL;
-    problem_t *P = PyMem_Malloc(sizeof(problem_t));
-    if (!P) return PyErr_NoMemory();
-    buf_t bufs[3];
-    memset(bufs, 0, sizeof bufs);
-    PyObject *out = NULL, *history = NULL;
-    double *mem = NULL;
-    if (!parse_problem(P, z1, K, correct, oR, ob, ouv, opsc, rho_limit, orho) ||
-        !get_buf(ox, &bufs[0], 1, P->nx, "x") || !get_buf(ores, &bufs[1], 1, 2 * P->n, "res") ||
-        !get_buf(oJ, &bufs[2], 1, (Py_ssize_t)P->nx * 2 * P->n, "J"))
-        goto finish;
-    if (!bufs[0].held || !bufs[1].held || !bufs[2].held) {
-        PyErr_SetString(PyExc_ValueError, "x, res and J are required");
-        goto finish;
-    }
+/* The solver's numeric loop (no Python API: lm_solve runs it without the GIL). ``hist`` has room
+ * for max_nfev + 1 costs; returns the status (a key of lm.MESSAGES). */
+typedef struct {
+    const char *status;
+    double cost;
+    int nfev, njev, j_valid, n_hist;
+} lmout_t;
+
+static void lm_run(const problem_t *P, double *x, double *r, double *J, double *mem, double *hist,
+                   double ftol, double xtol, double gtol, int max_nfev, evalctx_t *E,
+                   lmout_t *out) {
     const int NP = P->nx, m = (int)(2 * P->n);
-    double *x = bufs[0].b.buf, *r = bufs[1].b.buf, *J = bufs[2].b.buf;
-    /* work memory: r_new (m), A, As, L (P x P), g, col, diag, x_new and the step vectors (P) */
-    mem = PyMem_Malloc(sizeof(double) * ((size_t)m + 3 * (size_t)NP * NP + 10 * (size_t)NP));
-    history = PyList_New(0);
-    if (!mem || !history) {
-        PyErr_NoMemory();
-        goto finish;
-    }
     double *r_new = mem, *A = r_new + m, *As = A + (size_t)NP * NP, *L = As + (size_t)NP * NP;
     double *g = L + (size_t)NP * NP, *col = g + NP, *diag = col + NP, *x_new = diag + NP;
     lmws_t ws = {NP, As, x_new + NP, L, x_new + 2 * NP, x_new + 3 * NP, x_new + 4 * NP,
                  x_new + 5 * NP, 0};
-    evalctx_t E = {P, 0, 0.0, 0, 0};
     const char *status = NULL;
-    int nfev = 1, njev = 0, j_valid = 0;
+    int nfev = 1, njev = 0, j_valid = 0, n_hist = 0;
     /* the accepted residuals live in ``cur`` (r or r_new), trial ones in the other buffer */
     double *cur = r, *trial = r_new;
-    lm_eval(&E, x, cur, NULL, 0);
+    lm_eval(E, x, cur, NULL, 0);
     double cost = dot(cur, cur, m);
+    hist[n_hist++] = cost;
     if (!isfinite(cost)) {
         status = "nonfinite";
+        goto done;
     }
-    {
-        PyObject *v = PyFloat_FromDouble(cost);
-        if (!v || PyList_Append(history, v) < 0) {
-            Py_XDECREF(v);
-            goto finish;
-        }
-        Py_DECREF(v);
-    }
-    if (status) goto done;
     int have_diag = 0, have_delta = 0, first = 1;
     double delta = 0.0, lam = 0.0, xnorm = 0.0;
     for (;;) {
         if (cost == 0.0) { status = "zero"; goto done; }
-        lm_eval(&E, x, cur, J, 1);     /* J right after the residual at x */
+        lm_eval(E, x, cur, J, 1);      /* J right after the residual at x */
         njev++;
         j_valid = 1;
         normal_equations(J, cur, m, NP, A, g);
@@ -805,7 +799,7 @@ static PyObject *lm_solve(PyObject *self, PyObject *args) {
                 first = 0;
             }
             for (int i = 0; i < NP; i++) x_new[i] = x[i] + p[i] / diag[i];
-            lm_eval(&E, x_new, trial, NULL, 0);
+            lm_eval(E, x_new, trial, NULL, 0);
             nfev++;
             const double cost_new = dot(trial, trial, m);
             double jh2 = 0.0;                                   /* |J h|^2 = p As p */
@@ -830,12 +824,7 @@ static PyObject *lm_solve(PyObject *self, PyObject *args) {
                 memcpy(x, x_new, sizeof(double) * NP);
                 double *sw = cur; cur = trial; trial = sw;
                 cost = cost_new;
-                PyObject *v = PyFloat_FromDouble(cost);
-                if (!v || PyList_Append(history, v) < 0) {
-                    Py_XDECREF(v);
-                    goto finish;
-                }
-                Py_DECREF(v);
+                hist[n_hist++] = cost;          /* <= one per evaluation: room for max_nfev + 1 */
                 xnorm = 0.0;
                 for (int i = 0; i < NP; i++) xnorm += (diag[i] * x[i]) * (diag[i] * x[i]);
                 xnorm = sqrt(xnorm);
@@ -844,10 +833,8 @@ static PyObject *lm_solve(PyObject *self, PyObject *args) {
             const int f_conv = fabs(actred) <= ftol && prered <= ftol && 0.5 * ratio <= 1.0;
             const int x_conv = delta <= xtol * xnorm;
             if (f_conv || x_conv || nfev >= max_nfev || delta <= 1e-300) {
-                if (!accepted) {      /* leave the roots (warm start) and residuals at x */
-                    lm_eval(&E, x, cur, NULL, 0);
-                    j_valid = 0;
-                }
+                if (!accepted)        /* leave the roots (warm start) and residuals at x; J at x */
+                    lm_eval(E, x, cur, NULL, 0);     /* (from the loop's top) is still valid */
                 if (f_conv || x_conv)
                     status = f_conv && x_conv ? "ftol+xtol" : (f_conv ? "ftol" : "xtol");
                 else if (nfev >= max_nfev) status = "max_nfev";
@@ -859,10 +846,69 @@ static PyObject *lm_solve(PyObject *self, PyObject *args) {
     }
 done:
     if (cur != r) memcpy(r, cur, sizeof(double) * m);
-    out = Py_BuildValue("sdiiOdiii", status, cost, nfev, njev, history, E.rho_end, j_valid,
-                        E.n_clamped, E.n_bad);
+    out->status = status;
+    out->cost = cost;
+    out->nfev = nfev;
+    out->njev = njev;
+    out->j_valid = j_valid;
+    out->n_hist = n_hist;
+}
+
+static PyObject *lm_solve(PyObject *self, PyObject *args) {
+    PyObject *ox, *oR, *ob, *ouv, *opsc, *orho, *ores, *oJ;
+    double z1, rho_limit, ftol, xtol, gtol;
+    int K, correct, max_nfev;
+    if (!PyArg_ParseTuple(args, "OdipOOOOdOOOdddi", &ox, &z1, &K, &correct, &oR, &ob, &ouv, &opsc,
+                          &rho_limit, &orho, &ores, &oJ, &ftol, &xtol, &gtol, &max_nfev))
+        return NULL;
+    if (max_nfev < 1 || max_nfev > 100000000) {
+        PyErr_SetString(PyExc_ValueError, "max_nfev must be in 1 .. 1e8");
+        return NULL;
+    }
+    problem_t *P = PyMem_Malloc(sizeof(problem_t));
+    if (!P) return PyErr_NoMemory();
+    buf_t bufs[3];
+    memset(bufs, 0, sizeof bufs);
+    PyObject *out = NULL;
+    double *mem = NULL, *hist = NULL;
+    if (!parse_problem(P, z1, K, correct, oR, ob, ouv, opsc, rho_limit, orho) ||
+        !get_buf(ox, &bufs[0], 1, P->nx, "x") || !get_buf(ores, &bufs[1], 1, 2 * P->n, "res") ||
+        !get_buf(oJ, &bufs[2], 1, (Py_ssize_t)P->nx * 2 * P->n, "J"))
+        goto finish;
+    if (!bufs[0].held || !bufs[1].held || !bufs[2].held) {
+        PyErr_SetString(PyExc_ValueError, "x, res and J are required");
+        goto finish;
+    }
+    {
+        const size_t NP = (size_t)P->nx, m = 2 * (size_t)P->n;
+        /* work memory: r_new (m), A, As, L (P x P), g, col, diag, x_new and the step vectors */
+        mem = PyMem_Malloc(sizeof(double) * (m + 3 * NP * NP + 10 * NP));
+        hist = PyMem_Malloc(sizeof(double) * ((size_t)max_nfev + 1));
+        if (!mem || !hist) {
+            PyErr_NoMemory();
+            goto finish;
+        }
+        evalctx_t E = {P, 0, 0.0, 0, 0};
+        lmout_t res;
+        Py_BEGIN_ALLOW_THREADS            /* the buffers stay exported (not resizable) meanwhile */
+        lm_run(P, bufs[0].b.buf, bufs[1].b.buf, bufs[2].b.buf, mem, hist, ftol, xtol, gtol,
+               max_nfev, &E, &res);
+        Py_END_ALLOW_THREADS
+        PyObject *history = PyList_New(res.n_hist);
+        if (!history) goto finish;
+        for (int i = 0; i < res.n_hist; i++) {
+            PyObject *v = PyFloat_FromDouble(hist[i]);
+            if (!v) {
+                Py_DECREF(history);
+                goto finish;
+            }
+            PyList_SET_ITEM(history, i, v);
+        }
+        out = Py_BuildValue("sdiiNdiii", res.status, res.cost, res.nfev, res.njev, history,
+                            E.rho_end, res.j_valid, E.n_clamped, E.n_bad);
+    }
 finish:
-    Py_XDECREF(history);
+    PyMem_Free(hist);
     PyMem_Free(mem);
     release(bufs, 3);
     release_problem(P);
@@ -934,10 +980,23 @@ static struct PyModuleDef module = {
 };
 
 /* scipy's BLAS through its Cython capsules (no link-time dependency); loops when absent */
-static void *capsule_fn(PyObject *capi, const char *name) {
+/* The capsule's function only when its signature is exactly the LP64 (int *) one our typedefs
+ * declare: an ILP64 scipy build (64-bit BLAS integers) gets the plain loops instead. */
+#define CY_D "__pyx_t_5scipy_6linalg_11cython_blas_d *"
+static const char *DSYRK_SIG = "void (char *, char *, int *, int *, " CY_D ", " CY_D ", int *, "
+                               CY_D ", " CY_D ", int *)";
+static const char *DGEMV_SIG = "void (char *, int *, int *, " CY_D ", " CY_D ", int *, " CY_D
+                               ", int *, " CY_D ", " CY_D ", int *)";
+
+static void *capsule_fn(PyObject *capi, const char *name, const char *signature) {
     PyObject *cap = PyDict_GetItemString(capi, name);
     if (!cap || !PyCapsule_CheckExact(cap)) return NULL;
-    void *fnp = PyCapsule_GetPointer(cap, PyCapsule_GetName(cap));
+    const char *sig = PyCapsule_GetName(cap);
+    if (!sig || strcmp(sig, signature) != 0) {
+        PyErr_Clear();
+        return NULL;
+    }
+    void *fnp = PyCapsule_GetPointer(cap, sig);
     if (!fnp) PyErr_Clear();
     return fnp;
 }
@@ -952,13 +1011,17 @@ PyMODINIT_FUNC PyInit__kernel(void) {
     if (blas) {
         PyObject *capi = PyObject_GetAttrString(blas, "__pyx_capi__");
         if (capi && PyDict_Check(capi)) {
-            blas_dsyrk = (dsyrk_t)capsule_fn(capi, "dsyrk");
-            blas_dgemv = (dgemv_t)capsule_fn(capi, "dgemv");
+            blas_dsyrk = (dsyrk_t)capsule_fn(capi, "dsyrk", DSYRK_SIG);
+            blas_dgemv = (dgemv_t)capsule_fn(capi, "dgemv", DGEMV_SIG);
         }
         Py_XDECREF(capi);
         Py_DECREF(blas);
     }
     PyErr_Clear();
-    PyModule_AddIntConstant(m, "scipy_blas", blas_dsyrk != NULL && blas_dgemv != NULL);
+    if (PyModule_AddIntConstant(m, "scipy_blas", blas_dsyrk != NULL && blas_dgemv != NULL) < 0 ||
+        PyModule_AddStringConstant(m, "source_sha256", KERNEL_SOURCE_SHA256) < 0) {
+        Py_DECREF(m);
+        return NULL;
+    }
     return m;
 }

@@ -30,21 +30,35 @@ from host.calibration.models import EquidistantModel, ScaramuzzaModel, branch_en
 from host.calibration.simulation import CalibrationGuess, Extrinsics, Observations
 from host.errors import InputError
 
+KERNEL_STATUS = "not built"      # why the compiled kernel is (not) in use, for tests and --help
+
+
 def _load_kernel():
-    """The compiled kernel (setup.py builds it; optional), or None. IRHS_KERNEL_PATH names another
-    build of it to load instead (`make test` runs the kernel tests on a sanitizer build)."""
+    """The compiled kernel (setup.py builds it; optional), or None: also when it was built from
+    another version of _kernel.c than the one beside it (a stale build: pip install -e .
+    rebuilds it). IRHS_KERNEL_PATH names another build of it to load instead (`make test` runs
+    the kernel tests on a sanitizer build)."""
+    global KERNEL_STATUS
+    import hashlib
     import os
+    from pathlib import Path
     path = os.environ.get("IRHS_KERNEL_PATH")
     if path:
         import importlib.util
         spec = importlib.util.spec_from_file_location("host.calibration._kernel", path)
         mod = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(mod)
+        KERNEL_STATUS = f"loaded from IRHS_KERNEL_PATH={path}"
         return mod
     try:
         from host.calibration import _kernel as mod
     except ImportError:      # pragma: no cover - depends on the build
         return None
+    src = Path(__file__).with_name("_kernel.c")
+    if src.exists() and hashlib.sha256(src.read_bytes()).hexdigest() != mod.source_sha256:
+        KERNEL_STATUS = f"stale: {mod.__file__} was built from another _kernel.c (pip install -e .)"
+        return None
+    KERNEL_STATUS = "built"
     return mod
 
 
@@ -55,6 +69,8 @@ ROBUST_LOSSES = ("soft_l1", "huber", "cauchy", "arctan")
 METHODS = ("dense", "lm", "trf")
 JACOBIANS = ("analytic", "2-point", "2-point-model")
 KERNELS = ("auto", "c", "numpy")
+KERNEL_MAX_TARGETS = 1000          # _kernel.c's MAX_TARGETS
+KERNEL_MAX_ORDER = 30              # _kernel.c's MAX_COEF - 2 (a0, a2..aN: N coefficients)
 
 
 def kernel_available() -> bool:
@@ -281,9 +297,16 @@ class _Problem:
         self._lut_unit = np.linspace(0.0, 1.0, self._LUT_N)
         self.jac_costs: list = []
         if kernel == "c" and _kernel is None:
-            raise InputError("the compiled kernel is not built (pip install -e . builds it; "
-                             "use kernel 'numpy' or 'auto')", field="kernel", value=kernel)
-        self.kernel = "c" if kernel in ("c", "auto") and _kernel is not None else "numpy"
+            raise InputError(f"the compiled kernel is not in use ({KERNEL_STATUS}; pip install "
+                             f"-e . builds it; use kernel 'numpy' or 'auto')", field="kernel",
+                             value=kernel)
+        fits = n_targets <= KERNEL_MAX_TARGETS and order <= KERNEL_MAX_ORDER
+        if kernel == "c" and not fits:
+            raise InputError(f"the compiled kernel takes at most {KERNEL_MAX_TARGETS} targets and "
+                             f"order {KERNEL_MAX_ORDER} (use kernel 'numpy' or 'auto')",
+                             field="kernel", value=f"{n_targets} targets, order {order}")
+        self.kernel = "c" if kernel in ("c", "auto") and _kernel is not None and fits \
+            else "numpy"
         self._cstate = None                  # (x, Jacobian written) of the latest C evaluation
         self._rho_c = np.zeros(n)            # the C kernel's roots (its warm start)
         self._Jc = np.empty((2 * n, self.nx)) if self.kernel == "c" else None   # its J (2n, P)
@@ -438,6 +461,7 @@ class _Problem:
         key = x.tobytes()
         same = self._cstate is not None and self._cstate[0] == key
         rho_end = self._cstate[2] if same else -1.0
+        self._state = None                        # the kernel writes the shared buffers
         _status, n_clamped, n_bad, rho_end = _kernel.evaluate(
             x, *self._kernel_problem(), rho_end, self._c_warm or same, same, self._res,
             self._Jc if jac else None)
@@ -461,6 +485,7 @@ class _Problem:
             return levenberg_marquardt(self.residual, self.jacobian_t, x0, ftol=ftol, xtol=xtol,
                                        gtol=gtol, max_nfev=max_nfev)
         x = np.array(x0, float)
+        self._state = None                        # the kernel writes the shared buffers
         status, cost, nfev, njev, history, rho_end, j_valid, n_clamped, n_bad = _kernel.lm_solve(
             x, *self._kernel_problem(), self._res, self._Jc, float(ftol), float(xtol), float(gtol),
             int(max_nfev))
@@ -519,10 +544,15 @@ class _Problem:
         out = res.reshape(-1)
         bad = None
         self.all_imaged = c_full is None or _ok.all()
-        if not np.isfinite(out.sum()):   # keep residuals finite (never happens near a solution)
+        if c_full is not None and not c_full[0] > 0:
+            bad = np.ones(self.n, bool)        # a0 <= 0: not a camera model (as the C kernel)
+        elif not np.isfinite(out.sum()):
             bad = ~np.isfinite(res).all(0)
+        if bad is not None and bad.any():    # keep residuals finite (never near a solution)
             res[:, bad] = 1e3 + np.array([[u0], [v0]]) - obs[:, bad]
             self.all_imaged = False
+        else:
+            bad = None
         self._state = (x.copy(), Ry, Rx, Rz, RxRz, Rcp, Y, Xc, r, theta, inv_r, cx, sy, rho,
                        up, vp, k, s, c_full, bad)
         return out

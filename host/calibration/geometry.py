@@ -55,7 +55,8 @@ def R_P_B(omega_x_deg, omega_z_deg, axis_order: str = "printed"):
         raise ValueError(f"axis_order must be one of {AXIS_ORDERS}, not {axis_order!r}")
     # the products written out (one array op per element instead of two stacked (..., 3, 3)
     # matrices and a batched matmul; tests/calibration check them against rot_x @ rot_z)
-    wx, wz = np.broadcast_arrays(np.radians(omega_x_deg), np.radians(omega_z_deg))
+    wx, wz = np.broadcast_arrays(np.radians(np.asarray(omega_x_deg, float)),
+                                 np.radians(np.asarray(omega_z_deg, float)))
     cx, sx, cz, sz = np.cos(wx), np.sin(wx), np.cos(wz), np.sin(wz)
     z = np.zeros_like(cx)
     if axis_order == "printed":          # R(X, wx) R(Z, wz)

@@ -46,23 +46,40 @@ def _polyval(rho, c):
     return out
 
 
-def branch_end(poly_full, rho_max):
-    """End of the first increasing branch of theta(rho) = atan2(rho, P(rho)): the smallest
-    positive root of d theta / d rho ~ P(rho) - rho P'(rho) = sum (1 - i) c_i rho^i (exact, from
-    the polynomial's roots, so that no narrow dip is missed), at most ``rho_max``."""
-    c = np.asarray(poly_full, float)
-    q = c * (1.0 - np.arange(len(c)))
+def _positive_real_roots(q):
+    """Positive real roots of the polynomial with ascending coefficients ``q`` (companion-matrix
+    eigenvalues, LAPACK balances it; a near-double pair counts as real)."""
     nz = np.flatnonzero(q)
     if len(nz) == 0 or nz[-1] == 0:
-        return float(rho_max)
+        return np.empty(0)
     q = q[: nz[-1] + 1]
     d = len(q) - 1
-    companion = np.zeros((d, d))                # eigenvalues = roots (LAPACK balances it)
+    companion = np.zeros((d, d))
     companion[1:, :-1] = np.eye(d - 1)
     companion[:, -1] = -q[:-1] / q[-1]
     roots = np.linalg.eigvals(companion)
-    real = roots.real[(np.abs(roots.imag) <= 1e-9 * np.abs(roots)) & (roots.real > 0)]
-    return float(min(real.min(), rho_max)) if real.size else float(rho_max)
+    return roots.real[(np.abs(roots.imag) <= 1e-9 * np.abs(roots)) & (roots.real > 0)]
+
+
+def branch_end(poly_full, rho_max):
+    """End of the first increasing branch of theta(rho) = atan2(rho, P(rho)): the smallest
+    positive root of d theta / d rho ~ Q(rho) = P(rho) - rho P'(rho) = sum (1 - i) c_i rho^i
+    (exact, from the polynomial's roots, so that no narrow dip is missed), at most ``rho_max``.
+    A local minimum of Q within 1e-12 of the size of its terms counts as a (double) root: the
+    compiled kernel's rule (_kernel.c branch_end_c), so both give the same end where a dip just
+    touches or narrowly crosses zero and the eigenvalues come out as a complex pair."""
+    c = np.asarray(poly_full, float)
+    q = c * (1.0 - np.arange(len(c)))
+    ends = [_positive_real_roots(q)]
+    if len(q) > 2:
+        crit = _positive_real_roots(q[1:] * np.arange(1, len(q)))
+        if crit.size:
+            powers = crit[:, None] ** np.arange(len(q))
+            touch = np.abs(powers @ q) <= 1e-12 * (powers @ np.abs(q))
+            ends.append(crit[touch])
+    cand = np.concatenate(ends)
+    cand = cand[cand <= rho_max]
+    return float(cand.min()) if cand.size else float(rho_max)
 
 
 def shape_failure_rho(P, rho_corner: float, samples: int = 257) -> float | None:

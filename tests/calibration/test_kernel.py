@@ -110,20 +110,40 @@ def test_calibration_same_with_either_kernel(sigma, seed):
 @needs_kernel
 def test_bad_buffers_are_refused():
     """The kernel checks its buffers' sizes and types (no out-of-bounds access)."""
-    from host.calibration import _kernel
+    from host.calibration.estimator import _kernel
 
     _pn, pc, x0 = _pair("ideal", "printed", "printed")
     geo = pc.geo
     args = [x0, 10.0, 3, False, geo.RpbT, geo.bounds_f, geo.uv_t, None, 1920.0, pc._rho_c, -1.0,
             False, False, pc._res, None]
     assert _kernel.evaluate(*args)[0] == 0
-    for i, bad in [(0, x0[:-1]), (4, geo.RpbT[:, :, :-1].copy()), (13, np.empty(5)),
-                   (0, x0.astype(np.float32)), (14, np.empty((3, 3))), (9, np.empty(3)),
-                   (5, np.array([0.0, 5.0, 2.0, float(len(pc._rho_c))]))]:
+    n = float(len(pc._rho_c))
+    cases = [(0, x0[:-1]), (4, geo.RpbT[:, :, :-1].copy()), (13, np.empty(5)),
+             (0, x0.astype(np.float32)), (14, np.empty((3, 3))), (9, np.empty(3)),
+             (5, np.array([0.0, 5.0, 2.0, n])),                   # not in order
+             (5, np.array([0.0, np.nan, 200.0, n])), (5, np.array([0.0, 1e30, 200.0, n])),
+             (5, np.array([0.0, 100.5, 200.0, n])), (5, np.array([0.0, 100.0, 200.0, n + 1])),
+             (7, ()), (7, (1.0,) * 32), (2, 0), (2, 1001), (4, None), (13, None)]
+    for i, bad in cases:
         b = list(args)
         b[i] = bad
         with pytest.raises(ValueError):
             _kernel.evaluate(*b)
+    # lm_solve checks the same and its own buffers
+    lm_args = [x0.copy(), 10.0, 3, False, geo.RpbT, geo.bounds_f, geo.uv_t, None, 1920.0,
+               pc._rho_c, pc._res, pc._Jc, 1e-12, 1e-12, 3e-4, 100]
+    assert _kernel.lm_solve(*lm_args)[0] in ("gtol", "ftol", "xtol", "ftol+xtol")
+    for i, bad in [(0, x0[:-1]), (0, x0.astype(np.float32)), (10, np.empty(5)),
+                   (11, np.empty((2, 2))), (11, None), (9, np.empty(2)),
+                   (5, np.array([0.0, np.nan, 200.0, n])), (15, 0)]:
+        b = list(lm_args)
+        b[i] = bad
+        with pytest.raises(ValueError):
+            _kernel.lm_solve(*b)
+    x_strided = np.stack([x0, x0], 1)[:, 0]                  # the right length, not contiguous
+    assert len(x_strided) == len(x0) and not x_strided.flags.c_contiguous
+    with pytest.raises((ValueError, BufferError)):
+        _kernel.evaluate(x_strided, *args[1:])
 
 
 def test_kernel_option_is_checked():
@@ -163,17 +183,23 @@ def test_compiled_lm_follows_the_python_lm(kind, sigma, seed):
     py = levenberg_marquardt(pc.residual, pc.jacobian_t, x0, ftol=1e-12, xtol=1e-12, gtol=3e-4)
     c = pc.solve_lm(x0, 1e-12, 1e-12, 3e-4, 5000)
     assert c.success and py.success and c.status == py.status
-    assert abs(len(c.cost_history) - len(py.cost_history)) <= 1
+    if kind == "poly":       # a well-conditioned start: step for step the same
+        assert (c.nfev, c.njev) == (py.nfev, py.njev)
+        assert np.allclose(c.cost_history, py.cost_history, rtol=1e-8, atol=1e-12)
+    else:                    # Table 2's rank-deficient guess: the first damped step depends on
+        assert abs(len(c.cost_history) - len(py.cost_history)) <= 1     # Cholesky roundings
     assert c.cost == pytest.approx(py.cost, rel=1e-6, abs=1e-12)
     # the problem's buffers hold the solution's residuals afterwards
     assert np.array_equal(pc.residual(c.x), pc._res.reshape(-1))
     pn = _Problem(obs, 3, "printed", 10.0, kind, 4, 384, 288, kernel="numpy")
     assert np.allclose(pc.residual(c.x), pn.residual(c.x), atol=1e-9)
+    Jn = pn.jacobian_t(c.x)            # J after the solve (its j_valid / roots bookkeeping)
+    assert np.allclose(pc.jacobian_t(c.x), Jn, rtol=0, atol=1e-9 * np.abs(Jn).max())
 
 
 @needs_kernel
 def test_compiled_normal_equations():
-    from host.calibration import _kernel
+    from host.calibration.estimator import _kernel
 
     rng = np.random.default_rng(0)
     J, r = rng.normal(size=(1330, 22)), rng.normal(size=1330)
@@ -191,7 +217,7 @@ def test_plain_loops_without_scipy_blas():
     import subprocess
     import sys
 
-    code = ("import json; from host.calibration import _kernel; "
+    code = ("import json; from host.calibration.estimator import _kernel; "
             "from host.calibration.estimator import calibrate; "
             "from host.calibration.simulation import simulate; "
             "r = calibrate(simulate(1.0, 31)[0]); "
@@ -211,7 +237,7 @@ def test_compiled_branch_end_agrees_with_the_companion_matrix():
     """The kernel's exact branch end (root isolation by the derivative's roots) equals
     models.branch_end (companion-matrix eigenvalues) on camera-like and random polynomials,
     including ones whose branch ends at rho_limit."""
-    from host.calibration import _kernel
+    from host.calibration.estimator import _kernel
     from host.calibration.models import branch_end
 
     rng = np.random.default_rng(0)
@@ -244,7 +270,89 @@ def test_garbage_parameters_never_crash(kind):
         r = pc.residual(x)
         J = pc.jacobian_t(x)
         assert r.shape == (2 * pc.n,) and J.shape == (pc.nx, 2 * pc.n)
+        if np.all(np.isfinite(x)) and np.all(np.abs(x) < 1e150):
+            # the bad-point rule keeps every residual finite whenever u0, v0 are
+            assert np.all(np.isfinite(r)), trial
+            assert not pc.all_imaged or np.all(np.isfinite(J))
         if trial % 10 == 0:
             res = pc.solve_lm(x, 1e-12, 1e-12, 3e-4, 50)
             assert res.status in ("gtol", "ftol", "xtol", "ftol+xtol", "zero", "max_nfev",
                                   "stalled", "nonfinite")
+
+
+@needs_kernel
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_agree_past_the_certified_bound_on_bad_rows_and_for_a0_not_positive():
+    """The kernel's rarer paths against the numpy reference: a warm evaluation whose rays go
+    past the certified bound (a0 grown by 60 % after a warm start: the exact branch end is
+    computed and the pass restarts), rows whose residuals overflow (the bad-point rule), a0 <= 0 (not a camera model:
+    every point bad, in both)."""
+    pn, pc, x0 = _pair("poly", "printed", "physical")
+    ia0 = pn.n_ext + 4
+    for scale in (0.8, 1.6):   # 1.6: the roots grow past 1.25 x the warm maximum
+        pc.residual(x0)                              # warm roots
+        x = x0.copy()
+        x[ia0] *= scale
+        for xx in (x, x0):
+            assert np.allclose(pc.residual(xx), pn.residual(xx), atol=1e-6)
+            assert pc.all_imaged == pn.all_imaged
+    xb = x0.copy()
+    xb[pn.n_ext + 2] = 1e307                         # k huge: u = k u' + .. overflows
+    rn, rc = pn.residual(xb).copy(), pc.residual(xb).copy()
+    assert np.all(np.isfinite(rc)) and np.allclose(rc, rn, atol=1e-6)
+    assert not pc.all_imaged and not pn.all_imaged
+    Jn, Jc = pn.jacobian_t(xb), pc.jacobian_t(xb)     # (k x finite overflows in J as well)
+    assert np.allclose(Jc, Jn, rtol=1e-9, atol=1e-9, equal_nan=True)
+    for a0 in (0.0, -50.0):
+        xa = x0.copy()
+        xa[ia0] = a0
+        rn, rc = pn.residual(xa).copy(), pc.residual(xa).copy()
+        assert np.allclose(rc, rn, atol=1e-9) and not pc.all_imaged and not pn.all_imaged
+        assert np.allclose(pc.jacobian_t(xa), pn.jacobian_t(xa), atol=1e-12)
+
+
+@needs_kernel
+def test_kernel_uses_scipy_blas_on_the_standard_wheel():
+    """The capsule signatures are checked (an ILP64 scipy would get the loops); on the LP64 wheels
+    this project pins, the BLAS path must be the one in use (else the speed figures change)."""
+    from host.calibration.estimator import _kernel
+
+    if os.environ.get("IRHS_KERNEL_NO_BLAS") != "1":
+        assert _kernel.scipy_blas == 1
+
+
+@needs_kernel
+def test_normal_equations_with_no_rows_in_both_paths():
+    import subprocess
+    import sys
+
+    from host.calibration.estimator import _kernel
+
+    A, g = np.full((3, 3), 7.0), np.full(3, 7.0)
+    _kernel.normal(np.empty((0, 3)), np.empty(0), A, g)
+    assert not A.any() and not g.any()
+    code = ("import numpy as np; from host.calibration.estimator import _kernel; "
+            "A, g = np.full((3, 3), 7.0), np.full(3, 7.0); "
+            "_kernel.normal(np.empty((0, 3)), np.empty(0), A, g); "
+            "print(_kernel.scipy_blas, int(A.any() or g.any()))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env=dict(os.environ, IRHS_KERNEL_NO_BLAS="1"), timeout=60)
+    assert out.stdout.split() == ["0", "0"]
+
+
+@needs_kernel
+@pytest.mark.parametrize("rel", [0.0, 1e-15, 1e-13, -1e-13, 1e-10, -1e-10])
+def test_branch_end_at_double_roots_agrees(rel):
+    """Q = P - rho P' with a (near-)double root at rho = 500: the C and numpy branch ends agree
+    whether the dip touches, stays just above or narrowly crosses zero."""
+    from host.calibration.estimator import _kernel
+    from host.calibration.models import branch_end
+
+    a = 500.0
+    q = 150.0 / (a ** 3 / 2) * np.array([a ** 3 / 2, 0.0, -1.5 * a, 1.0])
+    q[0] *= 1 + rel
+    c = np.empty(4)
+    c[0], c[1], c[2:] = q[0], 0.0, q[2:] / (1.0 - np.arange(2, 4))
+    ref = branch_end(c, 1920.0)
+    assert _kernel.branch_end(list(c), 1920.0) == pytest.approx(ref, rel=1e-8)
+    assert ref == (1920.0 if rel >= 1e-10 else pytest.approx(500.0, rel=1e-5))
