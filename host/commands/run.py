@@ -79,8 +79,18 @@ def run(args) -> int:
     eps = read_endpoints(args.sim_endpoints) if args.sim_endpoints else None
     events = EventLog(quiet=args.quiet)
     state = {"result_run_id": args.result} if args.result else {}
+    records = runs_dir = None
+
+    def summary():
+        print("\n".join(summary_lines(records, runs_dir)))
+        n_pass = sum(r.outcome is Outcome.PASS for r in records)
+        print(f"batch: {n_pass}/{len(records)} PASS")
+        sys.stdout.flush()
+        return n_pass
+
     try:
         with Station(loaded, runs_dir=args.runs_dir, sim_endpoints=eps, events=events) as st:
+            runs_dir = st.runs_dir
             if args.resume:
                 rec = st.run_unit(args.sequence, serials[0] if serials else "",
                                   operator=args.operator, resume=args.resume, state=state)
@@ -88,16 +98,16 @@ def run(args) -> int:
             else:
                 _, records = st.run_batch(args.sequence, serials, operator=args.operator,
                                           state=state)
-            runs_dir = st.runs_dir
-    except Terminated as exc:
-        # SIGTERM / SIGHUP outside a unit's run (start-up, between units, reports): the station
-        # has been driven to the safe state and closed on the way out of the with block
-        print(f"irhs run: aborted by {exc} (station driven to the safe state)", file=sys.stderr)
+    except (Terminated, KeyboardInterrupt) as exc:
+        # a signal outside a unit's run (start-up, between units, reports, the final close):
+        # the station has been driven to the safe state and closed on the way out of the with
+        # block; the units that finished keep their summary
+        if records is not None:
+            summary()
+        what = "interrupted" if isinstance(exc, KeyboardInterrupt) else f"aborted by {exc}"
+        print(f"irhs run: {what} (station driven to the safe state)", file=sys.stderr)
         return 130
-    print("\n".join(summary_lines(records, runs_dir)))
-    n_pass = sum(r.outcome is Outcome.PASS for r in records)
-    print(f"batch: {n_pass}/{len(records)} PASS")
-    sys.stdout.flush()
+    n_pass = summary()
     if any(r.outcome is Outcome.ABORTED for r in records):
         return 130
     return 0 if n_pass == len(records) else 1

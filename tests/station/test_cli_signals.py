@@ -158,6 +158,7 @@ def test_signal_during_the_final_close_is_exit_130_after_the_safe_state(sims, tm
     out, err = p.communicate(timeout=60)
     assert p.returncode == 130, (p.returncode, err)
     assert says in err and "Traceback" not in err
+    assert "IRHS-T-9999" in out and "batch: 0/1 PASS" in out     # the finished unit's summary
     assert_sim_safe(sims.control)    # the heater the hook switched on: off, despite the signal
     (rd,) = runs.glob("2*")
     assert load_record(rd).outcome is Outcome.FAIL          # the run itself is complete
