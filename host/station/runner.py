@@ -24,6 +24,7 @@ from pathlib import Path
 from drivers.errors import DriverError
 from host.errors import InputError, SafetyError
 from host.station.clock import SimClock, WallClock
+from host.station.deadman import DeadMan
 from host.station.engine import Engine, new_record
 from host.station.events import EventLog
 from host.station.hardware import backup_factory, open_hardware
@@ -77,6 +78,7 @@ class Station:
         self.endpoints = None
         self._mounted = None       # simulated station: the sim device the sensor driver talks to
         self._restore_signals = None   # the previous SIGTERM/SIGHUP/SIGUSR1 handlers
+        self.deadman = None            # the dead man's switch process (host.station.deadman)
         #: a unit's run ended ABORTED (the operator's abort is recorded; irhs run exits 130)
         self.aborted = False
 
@@ -135,6 +137,9 @@ class Station:
         if problems:
             raise SafetyError("cannot reach the safe state at start-up: " + "; ".join(problems))
         self.safety.start()
+        # the dead man's switch: drives the safe state if this process dies without closing
+        self.deadman = DeadMan(self.loaded, self.endpoints, sf.teardown_timeout_s,
+                               self.runs_dir / "deadman.log")
 
     def close(self) -> deferred_interrupts:
         """Drive the safe state, stop the watchdog, close the drivers, the store and the
@@ -145,6 +150,9 @@ class Station:
                 self.safety.safe_state("station shut-down")
                 self.safety.stop()
                 self.safety.close_backup()
+            if self.deadman is not None:        # a normal close: it must not act
+                self.deadman.disarm()
+                self.deadman = None
             if self.hw is not None:
                 self.hw.close()
                 self.hw = None

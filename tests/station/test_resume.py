@@ -83,8 +83,14 @@ def test_kill_9_mid_sweep_then_resume(sims, tmp_path):
     sims.control.call("reset")
     runs = tmp_path / "runs"
     rd, before = _kill_9_mid_sweep(_irhs(sims, runs), runs)
-    # nothing drove the safe state (kill -9): the simulated heaters are still on
-    assert any(h["output_on"] for h in sims.control.state()["heaters"].values())
+    # the station could not drive the safe state (kill -9): its dead man's switch did, through
+    # its own connections, within seconds
+    log = runs / "deadman.log"
+    deadline = time.monotonic() + 15.0
+    while any(h["output_on"] for h in sims.control.state()["heaters"].values()) or \
+            "safe state driven" not in (log.read_text() if log.exists() else ""):
+        assert time.monotonic() < deadline, "the heaters stayed on after kill -9"
+        time.sleep(0.1)
 
     r = _irhs(sims, runs, "--resume", rd.name)
     out, err = r.communicate(timeout=180)
