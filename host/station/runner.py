@@ -24,7 +24,7 @@ from pathlib import Path
 from drivers.errors import DriverError
 from host.errors import InputError, SafetyError
 from host.station.clock import SimClock, WallClock
-from host.station.deadman import DeadMan
+from host.station.deadman import DeadMan, hardware_lock
 from host.station.engine import Engine, new_record
 from host.station.events import EventLog
 from host.station.hardware import backup_factory, open_hardware
@@ -106,6 +106,12 @@ class Station:
 
     def _start(self):
         self.runs_dir.mkdir(parents=True, exist_ok=True)
+        # a dead man's switch of a crashed station may still be driving the safe state (a
+        # --resume right after the crash): wait for it, never drive the hardware alongside it
+        with hardware_lock(self.runs_dir, timeout_s=90.0) as free:
+            if not free:
+                raise SafetyError(f"{self.runs_dir / 'deadman.lock'} is held: a dead man's switch "
+                                  f"is still driving the safe state")
         self.store = Store(self.db_path)
         if self._sim_endpoints is not None:
             from drivers.sim.control import ControlClient
@@ -146,16 +152,24 @@ class Station:
         simulators (if started here). Ctrl-C / SIGTERM / SIGHUP arriving meanwhile are deferred;
         returns the deferral (its ``received`` signals; ``__exit__`` raises the first)."""
         with deferred_interrupts(self.events.emit) as deferred:
+            problems = []
             if self.safety is not None:
-                self.safety.safe_state("station shut-down")
+                problems = self.safety.safe_state("station shut-down") or []
                 self.safety.stop()
                 self.safety.close_backup()
-            if self.deadman is not None:        # a normal close: it must not act
+            if self.deadman is not None and not problems:   # a normal close: it must not act
                 self.deadman.disarm()
                 self.deadman = None
             if self.hw is not None:
                 self.hw.close()
                 self.hw = None
+            if self.deadman is not None:
+                # the station's own shut-down safe state failed: with the station's connections
+                # closed, the dead man's switch retries it over its own (up to 60 s)
+                self.events.emit("warning", "the shut-down safe state failed: the dead man's "
+                                            "switch retries it over its own connections")
+                self.deadman.trigger()
+                self.deadman = None
             if self.store is not None:
                 self.store.close()
                 self.store = None

@@ -359,10 +359,12 @@ TERMINATING_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
 
 def install_signal_handlers(safety: SafetyController | None, emit: Callable):
     """Install the run's handlers: SIGTERM and SIGHUP -> :class:`Terminated`, SIGUSR1 -> watchdog
-    trip. Returns a function restoring the previous handlers. Main thread only."""
+    trip, SIGTSTP (Ctrl-Z) ignored with a warning. Returns a function restoring the previous
+    handlers. Main thread only."""
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
-    prev = {s: signal.getsignal(s) for s in (*TERMINATING_SIGNALS, signal.SIGUSR1)}
+    prev = {s: signal.getsignal(s) for s in (*TERMINATING_SIGNALS, signal.SIGUSR1,
+                                             signal.SIGTSTP)}
 
     def on_term(signum, frame):
         name = signal.Signals(signum).name
@@ -376,9 +378,18 @@ def install_signal_handlers(safety: SafetyController | None, emit: Callable):
         if safety is not None:
             safety.raise_trip()
 
+    def on_tstp(signum, frame):
+        # Ctrl-Z would stop the process with the heaters powered and the watchdog frozen
+        try:
+            emit("warning", "Ctrl-Z ignored: the station cannot be suspended with heaters "
+                            "powered (Ctrl-C aborts to the safe state)")
+        except Exception:  # noqa: BLE001 - a failing sink must not stop the station
+            pass
+
     for s in TERMINATING_SIGNALS:
         signal.signal(s, on_term)
     signal.signal(signal.SIGUSR1, on_usr1)
+    signal.signal(signal.SIGTSTP, on_tstp)
     if safety is not None:
         safety.interrupt_main = True
 
