@@ -117,7 +117,7 @@ class CalibrationOptions:
     xtol: float = 1e-12
     gtol: float = 3e-4
     max_nfev: int = 5000
-    restart_step1_mre_px: float | None = 10.0   # None: never restart step 1 (see calibrate)
+    restart_step1_median_px: float | None = 3.0    # None: never restart step 1 (see calibrate)
     kernel: str = "auto"                 # KERNELS: "c" compiled, "numpy" reference, "auto" c if built
 
 
@@ -881,10 +881,11 @@ def mirror_ideal(ex: Extrinsics, ideal: EquidistantModel):
     return twin, EquidistantModel(ideal.u0, ideal.v0, -ideal.f_px, ideal.width, ideal.height)
 
 
-def _step1_mre(prob: _Problem, res) -> float:
-    """MRE (px, Eq. 21) of the ideal-model fit at ``res.x`` (inf when not finite)."""
-    r = prob.residual(res.x)
-    m = math.sqrt(float(r @ r) / len(r))
+def _step1_median_px(prob: _Problem, res) -> float:
+    """Median point error (px, |(du, dv)| per point) of the ideal-model fit at ``res.x`` (inf
+    when not finite)."""
+    r = prob.residual(res.x).reshape(2, -1)
+    m = float(np.median(np.hypot(r[0], r[1])))
     return m if math.isfinite(m) else math.inf
 
 
@@ -941,23 +942,28 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
     loss = opt.robust_loss
     res1, hist1 = _solve(p1, x1, opt, loss, opt.robust_scale_step1_px)
     restart_note = ""
-    mre1 = _step1_mre(p1, res1)
-    if opt.restart_step1_mre_px is not None and not (res1.success and
-                                                     mre1 <= opt.restart_step1_mre_px):
+    med1 = _step1_median_px(p1, res1)
+    if opt.restart_step1_median_px is not None and not (
+            res1.success and med1 <= opt.restart_step1_median_px):
         # a gross error of the guess (the camera's roll phi off by ~90 deg or more leaves step 1
-        # in a wrong basin): also start from phi + 90, - 90, + 180 and keep the best fit
-        best = (mre1 if res1.success else math.inf, res1, hist1, 0.0)
+        # in a wrong basin): also start from phi + 90, - 90, + 180; a restart is kept only if
+        # it converged and its median point error is below 0.9 x the guess's (the median: the
+        # same test with a robust loss, whose fit outliers would dominate an MRE)
+        best = (med1, res1, hist1, 0.0)
         for dphi in (90.0, -90.0, 180.0):
             xr = p1.pack(replace(ex0, phi_deg=ex0.phi_deg + dphi),
                          EquidistantModel(guess.u0, guess.v0, guess.f_px, W, H))
             r, h = _solve(p1, xr, opt, loss, opt.robust_scale_step1_px)
-            m = _step1_mre(p1, r)
-            if r.success and m < best[0]:
+            m = _step1_median_px(p1, r)
+            if r.success and m < 0.9 * best[0]:
                 best = (m, r, h, dphi)
         if best[3] != 0.0:
-            restart_note = (f" step 1 restarted: the guess ended at MRE {mre1:.3g} px, phi "
-                            f"{best[3]:+.0f} deg from the guess at {best[0]:.3g} px;")
+            restart_note = (f" step 1 restarted: from the guess it ended at a median point error "
+                            f"of {med1:.3g} px, from phi {best[3]:+.0f} deg at {best[0]:.3g} px;")
             res1, hist1 = best[1], best[2]
+        else:
+            restart_note = (f" step 1 ended at a median point error of {med1:.3g} px; restarts "
+                            f"from phi +90/-90/+180 deg did not do better;")
     ex1, ideal = p1.unpack(res1.x)
     if ideal.f_px < 0:                  # the ideal model's mirror: the same fit with f > 0
         ex1, ideal = mirror_ideal(ex1, ideal)

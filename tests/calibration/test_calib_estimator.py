@@ -283,8 +283,8 @@ def test_mirror_of_the_ideal_model_projects_identically(form, axis):
 @pytest.mark.parametrize("dphi,remedy", [(100.0, None), (150.0, "mirror"), (-120.0, "restarted")])
 def test_grossly_wrong_roll_guess_still_converges(dphi, remedy):
     """A guess with the camera roll phi off by 100-150 deg (and other errors): step 1 lands at
-    the mirror solution f < 0 (mapped to its twin) or in a wrong basin (MRE > 10 px: restarted
-    from phi + 90, - 90, + 180); calibrate reaches the fit from Table 2's guess and says what it
+    the mirror solution f < 0 (mapped to its twin) or in a wrong basin (median point error above
+    3 px: restarted from phi + 90, - 90, + 180); calibrate reaches the fit from Table 2's guess and says what it
     did in the message."""
     from host.calibration.simulation import CalibrationGuess
 
@@ -298,5 +298,5 @@ def test_grossly_wrong_roll_guess_still_converges(dphi, remedy):
     assert ("restarted" in res.message) == (remedy == "restarted")
     assert ("mirror" in res.message) == (remedy == "mirror")
     if remedy == "restarted":         # without the restart it stays in the wrong basin
-        plain = calibrate(noisy, g, CalibrationOptions(restart_step1_mre_px=None))
+        plain = calibrate(noisy, g, CalibrationOptions(restart_step1_median_px=None))
         assert plain.mre_px > 10.0
