@@ -59,18 +59,23 @@ def _log(path: Path | None, text: str) -> None:
 
 
 @contextlib.contextmanager
-def hardware_lock(runs_dir: Path, timeout_s: float | None = None):
+def hardware_lock(runs_dir: Path, timeout_s: float | None = None, on_wait=None):
     """Hold ``deadman.lock`` in ``runs_dir`` (exclusive flock). With ``timeout_s``: wait at most
-    that long, then go on without it (returns False)."""
+    that long, then go on without it (returns False); ``on_wait()`` is called once if the lock
+    is held by another process when asked for."""
     runs_dir.mkdir(parents=True, exist_ok=True)
     with open(runs_dir / LOCK_NAME, "a") as f:
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        waited = False
         while True:
             try:
                 fcntl.flock(f, fcntl.LOCK_EX | (fcntl.LOCK_NB if deadline else 0))
                 got = True
                 break
             except BlockingIOError:
+                if not waited and on_wait is not None:
+                    on_wait()
+                waited = True
                 if time.monotonic() >= deadline:
                     got = False
                     break

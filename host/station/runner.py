@@ -108,7 +108,11 @@ class Station:
         self.runs_dir.mkdir(parents=True, exist_ok=True)
         # a dead man's switch of a crashed station may still be driving the safe state (a
         # --resume right after the crash): wait for it, never drive the hardware alongside it
-        with hardware_lock(self.runs_dir, timeout_s=90.0) as free:
+        def waiting():
+            self.events.emit("warning", "waiting for the dead man's switch of a station that "
+                                        "crashed: it is driving the safe state (deadman.lock)")
+
+        with hardware_lock(self.runs_dir, timeout_s=90.0, on_wait=waiting) as free:
             if not free:
                 raise SafetyError(f"{self.runs_dir / 'deadman.lock'} is held: a dead man's switch "
                                   f"is still driving the safe state")

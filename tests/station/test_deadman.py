@@ -4,6 +4,7 @@ without ``disarm`` (the station process died), it opens its own connection to ea
 drives the safe state, retrying a device it cannot reach, and logs it; a normal station close
 disarms it; a station starting while it acts waits for it. (kill -9 of a whole `irhs run`
 mid-sweep: tests/station/test_resume.py.)"""
+import io
 import threading
 import time
 
@@ -12,6 +13,7 @@ import pytest
 from drivers.sim.launcher import start_simulators
 from host.errors import SafetyError
 from host.station.deadman import DeadMan, hardware_lock
+from host.station.events import EventLog
 from host.station.hardware import backup_factory
 from host.station.runner import Station
 from tests.station.simcfg import small_config
@@ -126,6 +128,9 @@ def test_a_station_starting_while_a_switch_acts_waits_for_it(rig, tmp_path):
     t.start()
     time.sleep(0.2)
     t0 = time.monotonic()
-    with Station(loaded, runs_dir=str(runs), sim_endpoints=eps):
+    terminal = io.StringIO()
+    with Station(loaded, runs_dir=str(runs), sim_endpoints=eps,
+                 events=EventLog(terminal=terminal)):
         assert released.is_set() and time.monotonic() - t0 >= 0.7
     t.join()
+    assert "waiting for the dead man's switch" in terminal.getvalue()
