@@ -436,16 +436,14 @@ class _Problem:
         """Residuals (2n,) (model - measured: all u, then all v; rows sorted by target) at
         ``x``; keeps the state for :meth:`jacobian_t`. Returns an internal buffer."""
         if self.kernel == "c":
-            if self._cstate is None or self._cstate[0] != x.tobytes():
-                self._evaluate_c(x, jac=False)
+            self._evaluate_c(x, jac=False)
             return self._res.reshape(-1)
         return self._residual_numpy(x)
 
     def jacobian_t(self, x):
         """J^T (P, 2n) at ``x`` (after or without ``residual(x)``). Returns an internal buffer."""
         if self.kernel == "c":
-            if self._cstate is None or not self._cstate[1] or self._cstate[0] != x.tobytes():
-                self._evaluate_c(x, jac=True)
+            self._evaluate_c(x, jac=True)
             return self._Jc.T
         return self._jacobian_t_numpy(x)
 
@@ -455,20 +453,25 @@ class _Problem:
         roots; the first increasing branch of theta(rho) is bounded by 1.25 x their maximum
         (+ 1 px) when the kernel can certify theta increasing up to there and every ray lies
         below that point's field angle, otherwise by the exact branch end (computed in C, as
-        models.branch_end). A Jacobian right after the residual at the same ``x`` reuses its
-        roots and branch end."""
+        models.branch_end). Nothing is computed when the buffers already hold what is asked
+        for at ``x``; a Jacobian right after the residual at the same ``x`` reuses its roots and
+        branch end."""
         x = np.ascontiguousarray(x, float)
         key = x.tobytes()
         same = self._cstate is not None and self._cstate[0] == key
-        rho_end = self._cstate[2] if same else -1.0
+        if same and (self._cstate[1] or not jac):
+            return
         self._state = None                        # the kernel writes the shared buffers
         _status, n_clamped, n_bad, rho_end = _kernel.evaluate(
-            x, *self._kernel_problem(), rho_end, self._c_warm or same, same, self._res,
-            self._Jc if jac else None)
+            x, *self._kernel_problem(), self._cstate[2] if same else -1.0,
+            self._c_warm or same, same, self._res, self._Jc if jac else None)
+        self._kernel_wrote(key, jac, rho_end, n_clamped, n_bad)
+
+    def _kernel_wrote(self, key: bytes, jac: bool, rho_end: float, n_clamped: int, n_bad: int):
+        """Bookkeeping after the kernel wrote the buffers at the x whose bytes are ``key``."""
         self._c_warm = self.kind != "ideal"
         self.all_imaged = n_clamped == 0 and n_bad == 0
         self._cstate = (key, jac, rho_end)
-        self._state = None                        # the buffers now hold the kernel's results
 
     def _kernel_problem(self):
         """The kernel's problem arguments (z1 .. rho)."""
@@ -489,10 +492,7 @@ class _Problem:
         status, cost, nfev, njev, history, rho_end, j_valid, n_clamped, n_bad = _kernel.lm_solve(
             x, *self._kernel_problem(), self._res, self._Jc, float(ftol), float(xtol), float(gtol),
             int(max_nfev))
-        self._c_warm = self.kind != "ideal"
-        self.all_imaged = n_clamped == 0 and n_bad == 0
-        self._cstate = (x.tobytes(), bool(j_valid), rho_end)   # the buffers hold x's results
-        self._state = None
+        self._kernel_wrote(x.tobytes(), bool(j_valid), rho_end, n_clamped, n_bad)
         return LMResult(x, 0.5 * cost, status, status not in ("max_nfev", "nonfinite"), nfev,
                         njev, history)
 
@@ -937,7 +937,8 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
     geo = _Geometry(observations, K, opt.axis_order)
     p1 = _Problem(observations, K, opt.offset_form, opt.fixed_z1, "ideal", opt.order, W, H, geo,
                   opt.axis_order, opt.kernel)
-    x1 = p1.pack(ex0, EquidistantModel(guess.u0, guess.v0, guess.f_px, W, H))
+    ideal0 = EquidistantModel(guess.u0, guess.v0, guess.f_px, W, H)
+    x1 = p1.pack(ex0, ideal0)
     _check_rank(p1, _generic_point(p1, x1), "step 1")
     loss = opt.robust_loss
     res1, hist1 = _solve(p1, x1, opt, loss, opt.robust_scale_step1_px)
@@ -951,8 +952,7 @@ def calibrate(observations: Observations, guess: CalibrationGuess | None = None,
         # same test with a robust loss, whose fit outliers would dominate an MRE)
         best = (med1, res1, hist1, 0.0)
         for dphi in (90.0, -90.0, 180.0):
-            xr = p1.pack(replace(ex0, phi_deg=ex0.phi_deg + dphi),
-                         EquidistantModel(guess.u0, guess.v0, guess.f_px, W, H))
+            xr = p1.pack(replace(ex0, phi_deg=ex0.phi_deg + dphi), ideal0)
             r, h = _solve(p1, xr, opt, loss, opt.robust_scale_step1_px)
             m = _step1_median_px(p1, r)
             if r.success and m < 0.9 * best[0]:
