@@ -92,7 +92,7 @@ class _Armed:
 
     def __init__(self, arm: dict):
         from host.station.config import parse_config
-        from host.station.hardware import make_driver, sim_device_options
+        from host.station.hardware import config_driver
         from host.station.safety import SafetyController
 
         self.cfg = parse_config(arm["config_text"], arm["config_path"], check_drivers=False).config
@@ -104,9 +104,7 @@ class _Armed:
         hw = self.cfg.hardware
         self.devices = {"table": ("table", hw.table), **{h.name: ("heater", h) for h in hw.heaters}}
         # construct (not open) every driver now: a config the drivers refuse fails at arm time
-        self._make = lambda name: make_driver(self.devices[name][0], self.devices[name][1],
-                                              self.endpoints,
-                                              sim_device_options(self.cfg, self.devices[name][1]))
+        self._make = lambda name: config_driver(self.cfg, *self.devices[name], self.endpoints)
         for name in self.devices:
             self._make(name)
 

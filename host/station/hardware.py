@@ -90,15 +90,18 @@ class Hardware:
                 pass
 
 
+def config_driver(cfg, role: str, dev, endpoints: dict | None = None):
+    """Construct (not open) the driver of ``dev``, a device section of ``cfg``, with its simulator
+    options (:func:`make_driver`)."""
+    return make_driver(role, dev, endpoints, sim_device_options(cfg, dev))
+
+
 def build_hardware(cfg, endpoints: dict | None = None) -> Hardware:
     hw = cfg.hardware
-
-    def make(role, dev):
-        return make_driver(role, dev, endpoints, sim_device_options(cfg, dev))
-
-    return Hardware(table=make("table", hw.table),
-                    supplies={h.name: make("heater", h) for h in hw.heaters},
-                    sensor=make("sensor", hw.sensor))
+    return Hardware(table=config_driver(cfg, "table", hw.table, endpoints),
+                    supplies={h.name: config_driver(cfg, "heater", h, endpoints)
+                              for h in hw.heaters},
+                    sensor=config_driver(cfg, "sensor", hw.sensor, endpoints))
 
 
 def _close_all(drivers) -> None:
@@ -116,11 +119,11 @@ def backup_factory(cfg, endpoints: dict | None = None):
         hw = cfg.hardware
         opened = []
         try:
-            table = make_driver("table", hw.table, endpoints, sim_device_options(cfg, hw.table))
+            table = config_driver(cfg, "table", hw.table, endpoints)
             opened.append(table.open())
             sup = {}
             for h in hw.heaters:
-                sup[h.name] = make_driver("heater", h, endpoints, sim_device_options(cfg, h))
+                sup[h.name] = config_driver(cfg, "heater", h, endpoints)
                 opened.append(sup[h.name].open())
         except BaseException:
             _close_all(opened)
