@@ -508,6 +508,46 @@ PyDoc_STRVAR(evaluate_doc,
 "``rho_limit``). ``bounds`` (K + 1 floats): row ranges of the targets. Status: 0.\n\n"
 "branch_end(coefficients, rho_limit) -> that exact branch end (for tests).");
 
+/* One entry point's problem and its x, res and J buffers (bufs[0..2]). */
+typedef struct {
+    problem_t *P;
+    buf_t bufs[3];
+} call_t;
+
+/* Parse the problem and take the buffers (x read-only or written, J optional or required);
+ * returns 0 with an exception set. close_call releases everything either way. */
+static int open_call(call_t *C, double z1, int K, int correct, PyObject *oR, PyObject *ob,
+                     PyObject *ouv, PyObject *opsc, double rho_limit, PyObject *orho,
+                     PyObject *ox, int x_written, PyObject *ores, PyObject *oJ, int need_J) {
+    memset(C->bufs, 0, sizeof C->bufs);
+    C->P = PyMem_Malloc(sizeof(problem_t));
+    if (!C->P) {
+        PyErr_NoMemory();
+        return 0;
+    }
+    problem_t *P = C->P;                 /* parse_problem clears P->bufs first */
+    if (!parse_problem(P, z1, K, correct, oR, ob, ouv, opsc, rho_limit, orho) ||
+        !get_buf(ox, &C->bufs[0], x_written, P->nx, "x") ||
+        !get_buf(ores, &C->bufs[1], 1, 2 * P->n, "res") ||
+        !get_buf(oJ, &C->bufs[2], 1, (Py_ssize_t)P->nx * 2 * P->n, "J"))
+        return 0;
+    if (!C->bufs[0].held || !C->bufs[1].held || (need_J && !C->bufs[2].held)) {
+        PyErr_SetString(PyExc_ValueError, need_J ? "x, res and J are required"
+                                                 : "x and res are required");
+        return 0;
+    }
+    return 1;
+}
+
+static void close_call(call_t *C) {
+    release(C->bufs, 3);
+    if (C->P) {
+        release_problem(C->P);
+        PyMem_Free(C->P);
+        C->P = NULL;
+    }
+}
+
 static PyObject *evaluate(PyObject *self, PyObject *args) {
     PyObject *ox, *oR, *ob, *ouv, *opsc, *orho, *ores, *oJT;
     double z1, rho_limit, rho_end;
@@ -515,27 +555,16 @@ static PyObject *evaluate(PyObject *self, PyObject *args) {
     if (!PyArg_ParseTuple(args, "OdipOOOOdOdppOO", &ox, &z1, &K, &correct, &oR, &ob, &ouv, &opsc,
                           &rho_limit, &orho, &rho_end, &warm, &roots_exact, &ores, &oJT))
         return NULL;
-    problem_t *P = PyMem_Malloc(sizeof(problem_t));
-    if (!P) return PyErr_NoMemory();
-    buf_t bufs[3];
-    memset(bufs, 0, sizeof bufs);
+    call_t C;
     PyObject *out = NULL;
-    if (parse_problem(P, z1, K, correct, oR, ob, ouv, opsc, rho_limit, orho) &&
-        get_buf(ox, &bufs[0], 0, P->nx, "x") && get_buf(ores, &bufs[1], 1, 2 * P->n, "res") &&
-        get_buf(oJT, &bufs[2], 1, (Py_ssize_t)P->nx * 2 * P->n, "J")) {
-        if (!bufs[0].held || !bufs[1].held) {
-            PyErr_SetString(PyExc_ValueError, "x and res are required");
-        } else {
-            double used;
-            int ncl, nbad;
-            int st = eval_core(P, bufs[0].b.buf, rho_end, warm, roots_exact, bufs[1].b.buf,
-                               bufs[2].held ? bufs[2].b.buf : NULL, &used, &ncl, &nbad);
-            out = Py_BuildValue("iiid", st, ncl, nbad, used);
-        }
+    if (open_call(&C, z1, K, correct, oR, ob, ouv, opsc, rho_limit, orho, ox, 0, ores, oJT, 0)) {
+        double used;
+        int ncl, nbad;
+        int st = eval_core(C.P, C.bufs[0].b.buf, rho_end, warm, roots_exact, C.bufs[1].b.buf,
+                           C.bufs[2].held ? C.bufs[2].b.buf : NULL, &used, &ncl, &nbad);
+        out = Py_BuildValue("iiid", st, ncl, nbad, used);
     }
-    release(bufs, 3);
-    release_problem(P);
-    PyMem_Free(P);
+    close_call(&C);
     return out;
 }
 
@@ -865,21 +894,14 @@ static PyObject *lm_solve(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "max_nfev must be in 1 .. 1e8");
         return NULL;
     }
-    problem_t *P = PyMem_Malloc(sizeof(problem_t));
-    if (!P) return PyErr_NoMemory();
-    buf_t bufs[3];
-    memset(bufs, 0, sizeof bufs);
+    call_t C;
     PyObject *out = NULL;
     double *mem = NULL, *hist = NULL;
-    if (!parse_problem(P, z1, K, correct, oR, ob, ouv, opsc, rho_limit, orho) ||
-        !get_buf(ox, &bufs[0], 1, P->nx, "x") || !get_buf(ores, &bufs[1], 1, 2 * P->n, "res") ||
-        !get_buf(oJ, &bufs[2], 1, (Py_ssize_t)P->nx * 2 * P->n, "J"))
+    if (!open_call(&C, z1, K, correct, oR, ob, ouv, opsc, rho_limit, orho, ox, 1, ores, oJ, 1))
         goto finish;
-    if (!bufs[0].held || !bufs[1].held || !bufs[2].held) {
-        PyErr_SetString(PyExc_ValueError, "x, res and J are required");
-        goto finish;
-    }
     {
+        problem_t *P = C.P;
+        buf_t *bufs = C.bufs;
         const size_t NP = (size_t)P->nx, m = 2 * (size_t)P->n;
         /* work memory: r_new (m), A, As, L (P x P), g, col, diag, x_new and the step vectors */
         mem = PyMem_Malloc(sizeof(double) * (m + 3 * NP * NP + 10 * NP));
@@ -910,9 +932,7 @@ static PyObject *lm_solve(PyObject *self, PyObject *args) {
 finish:
     PyMem_Free(hist);
     PyMem_Free(mem);
-    release(bufs, 3);
-    release_problem(P);
-    PyMem_Free(P);
+    close_call(&C);
     return out;
 }
 
